@@ -1,0 +1,1 @@
+"""telepick detector service."""

@@ -1,0 +1,1 @@
+"""telepick objectdb service."""

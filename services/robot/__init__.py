@@ -1,0 +1,1 @@
+"""telepick robot service."""
