@@ -20,6 +20,7 @@ import asyncio
 import contextlib
 import inspect
 import logging
+import threading
 import time
 from collections import deque
 from collections.abc import AsyncIterator, Awaitable, Callable, Iterable
@@ -115,12 +116,25 @@ class Subscription(Generic[T]):
         self._ready = asyncio.Event()
         self._loop = asyncio.get_running_loop()
         self._closed = False
+        # Items from other threads wait here; one loop wake-up drains all that arrived meanwhile
+        # (deque appends are atomic, so no lock is needed).
+        self._inbox: deque[Any] = deque()
+        self._wakeup_pending = False
 
     # Called from any thread.
     def push_threadsafe(self, item: Any) -> None:
-        if not self._closed:
+        if self._closed:
+            return
+        self._inbox.append(item)
+        if not self._wakeup_pending:
+            self._wakeup_pending = True
             with contextlib.suppress(RuntimeError):  # the loop is closing
-                self._loop.call_soon_threadsafe(self.push, item)
+                self._loop.call_soon_threadsafe(self._drain_inbox)
+
+    def _drain_inbox(self) -> None:
+        self._wakeup_pending = False
+        while self._inbox:
+            self.push(self._inbox.popleft())
 
     # Called in the loop's thread.
     def push(self, item: Any) -> None:
@@ -138,10 +152,12 @@ class Subscription(Generic[T]):
         self._ready.set()
 
     def end(self) -> None:
-        """No more items will come; iteration stops once the queue is empty."""
-        self._loop.call_soon_threadsafe(self._end)
+        """No more items will come (any thread); iteration stops once the queue is empty."""
+        with contextlib.suppress(RuntimeError):
+            self._loop.call_soon_threadsafe(self._end)
 
     def _end(self) -> None:
+        self._drain_inbox()
         self._closed = True
         self._ready.set()
 
@@ -272,6 +288,7 @@ class ZenohBus:
         self._encodings: dict[str, Any] = {}
         self._served = _Served()
         self._counters = _Counters()
+        self._scratch = threading.local()  # per-thread encode buffers, see codec.encode
 
     @classmethod
     def open(cls, settings: BusSettings | None = None) -> ZenohBus:
@@ -308,11 +325,29 @@ class ZenohBus:
 
     def publish(self, key: str, message: Message, *, qos: Qos | None = None) -> None:
         """Publish a message; blocks briefly under congestion on streams that must not drop."""
-        self.publish_raw(key, encode(message), encoding=encoding_for(message), qos=qos)
+        scratch = self._scratch.__dict__.setdefault("buffers", {})
+        # The put copies the payload into Zenoh's buffers, so the scratch buffer is free again.
+        self.publish_raw(key, encode(message, scratch=scratch), encoding=encoding_for(message), qos=qos)
 
-    def publish_raw(self, key: str, payload: bytes, *, encoding: str = RAW_ENCODING, qos: Qos | None = None) -> None:
+    def publish_raw(
+        self, key: str, payload: bytes | bytearray, *, encoding: str = RAW_ENCODING, qos: Qos | None = None
+    ) -> None:
         """Publish bytes as they are, with an encoding string (replay, bridges)."""
         self._publisher(key, qos or qos_for_key(key)).put(payload, encoding=self._encoding(encoding))
+
+    def publish_raw_prepare(self, key: str, *, qos: Qos | None = None) -> None:
+        """Declare the publisher of ``key`` now, so that its first put is not the slow one."""
+        self._publisher(key, qos or qos_for_key(key))
+
+    def wait_for_matching(self, keys: Iterable[str], *, timeout_s: float) -> bool:
+        """Wait until every declared publisher of ``keys`` has a subscriber (True) or time out."""
+        deadline = time.monotonic() + timeout_s
+        pending = [self._publishers[k] for k in keys if k in self._publishers]
+        while pending and time.monotonic() < deadline:
+            pending = [p for p in pending if not p.matching_status.matching]
+            if pending:
+                time.sleep(0.01)
+        return not pending
 
     # -- subscribe -------------------------------------------------------------------------
     def _declare(self, key: str, qos: Qos, convert: Callable[[Any], T]) -> Subscription[T]:
@@ -353,7 +388,8 @@ class ZenohBus:
             else:
                 sub.push_threadsafe(QueryError(f"{selector}: {reply.err.payload.to_string()}"))
 
-        kwargs: dict[str, Any] = {"timeout": timeout_s, "target": z.QueryTarget.ALL}
+        # No consolidation: a served handler may stream several replies (progress) on one key.
+        kwargs: dict[str, Any] = {"timeout": timeout_s, "target": z.QueryTarget.ALL, "consolidation": z.ConsolidationMode.NONE}
         if payload is not None:
             kwargs["payload"] = encode(payload)
             kwargs["encoding"] = self._encoding(encoding_for(payload))

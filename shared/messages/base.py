@@ -33,7 +33,8 @@ _ARRAY_JSON_SCHEMA: dict[str, Any] = {
 
 def array_to_wire(array: np.ndarray) -> dict[str, Any]:
     """Describe ``array`` as dtype + shape + a zero-copy view of its bytes."""
-    contiguous = np.ascontiguousarray(array)
+    # (np.ascontiguousarray would turn a 0-d array into a 1-d one.)
+    contiguous = array if array.flags.c_contiguous else array.copy(order="C")
     if contiguous.dtype.byteorder == ">":
         contiguous = contiguous.astype(contiguous.dtype.newbyteorder("<"))
     return {

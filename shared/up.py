@@ -1,0 +1,101 @@
+"""``telepick up``: the embedded default on one machine.
+
+A Zenoh router (zenoh-python in router mode, loopback) in this process, and every built service
+in a process of its own connected to it. A service that dies is reported and restarted with
+exponential back-off; Ctrl-C (or SIGTERM) stops them all, politely first.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+from .router import open_router
+from .runtime import available_services
+
+__all__ = ["run_up"]
+
+log = logging.getLogger("telepick.up")
+
+BACKOFF_FIRST_S = 1.0
+BACKOFF_MAX_S = 30.0
+HEALTHY_AFTER_S = 30.0  # a service that ran this long starts again from the first back-off
+STOP_GRACE_S = 8.0
+
+
+@dataclass
+class _Child:
+    name: str
+    command: list[str]
+    process: subprocess.Popen[bytes] | None = None
+    started: float = 0.0
+    backoff_s: float = BACKOFF_FIRST_S
+    restart_at: float | None = None
+    restarts: int = 0
+    env: dict[str, str] = field(default_factory=dict)
+
+    def start(self) -> None:
+        self.process = subprocess.Popen(self.command, env=self.env)
+        self.started = time.monotonic()
+        self.restart_at = None
+        log.info("started %s (pid %d)", self.name, self.process.pid)
+
+
+def run_up(*, listen: str, services: Sequence[str] | None = None, restart: bool = True) -> int:
+    """Run the router and the services until SIGINT/SIGTERM; returns the exit code."""
+    names = list(services or available_services())
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    router = open_router([listen])
+    log.info("router listening on %s", listen)
+    env = {**os.environ, "TELEPICK_CONNECT": listen}
+    children = [
+        _Child(n, [sys.executable, "-m", "telepick.cli", "run", n, "--connect", listen], env=env) for n in names
+    ]
+    for child in children:
+        child.start()
+    try:
+        while not stop.wait(0.2):
+            now = time.monotonic()
+            for child in children:
+                if child.process is not None and child.process.poll() is not None:
+                    code = child.process.returncode
+                    child.process = None
+                    if not restart:
+                        log.error("%s exited with code %s", child.name, code)
+                        continue
+                    if now - child.started > HEALTHY_AFTER_S:
+                        child.backoff_s = BACKOFF_FIRST_S
+                    child.restart_at = now + child.backoff_s
+                    log.error("%s exited with code %s; restarting in %.0f s", child.name, code, child.backoff_s)
+                    child.backoff_s = min(child.backoff_s * 2, BACKOFF_MAX_S)
+                elif child.process is None and child.restart_at is not None and now >= child.restart_at:
+                    child.restarts += 1
+                    child.start()
+    finally:
+        _stop_all(children)
+        router.close()
+        log.info("all stopped")
+    return 0
+
+
+def _stop_all(children: Sequence[_Child]) -> None:
+    running = [c for c in children if c.process is not None and c.process.poll() is None]
+    for child in running:
+        child.process.send_signal(signal.SIGTERM)  # type: ignore[union-attr]
+    deadline = time.monotonic() + STOP_GRACE_S
+    for child in running:
+        try:
+            child.process.wait(max(0.1, deadline - time.monotonic()))  # type: ignore[union-attr]
+        except subprocess.TimeoutExpired:
+            log.warning("%s did not stop in %.0f s: killing it", child.name, STOP_GRACE_S)
+            child.process.kill()  # type: ignore[union-attr]
+            child.process.wait()  # type: ignore[union-attr]

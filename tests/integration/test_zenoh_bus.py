@@ -1,0 +1,134 @@
+"""Two real Zenoh sessions through a real router on loopback."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import AsyncIterator
+
+import numpy as np
+import pytest
+
+from telepick import keys
+from telepick.bus import Request, ZenohBus
+from telepick.config import BusSettings
+from telepick.errors import BusError, InputError, QueryError
+from telepick.messages import CameraIntrinsics, Health, RGBDFrame, ServiceState
+
+pytestmark = pytest.mark.integration
+
+
+def _frame(sequence: int) -> RGBDFrame:
+    rng = np.random.default_rng(sequence)
+    return RGBDFrame(
+        stamp_nanos=sequence,
+        frame_id="wrist",
+        sequence=sequence,
+        colour=rng.integers(0, 255, (480, 640, 3), dtype=np.uint8),
+        depth=rng.integers(0, 9000, (480, 640), dtype=np.uint16),
+        depth_scale=1000,
+        intrinsics=CameraIntrinsics(width=640, height=480, fx=525, fy=525, cx=319.5, cy=239.5),
+        world_from_camera=np.eye(4),
+    )
+
+
+def _health(stamp: int) -> Health:
+    return Health(stamp_nanos=stamp, service="t", state=ServiceState.RUNNING, uptime_s=1.0)
+
+
+async def _pair(endpoint: str) -> tuple[ZenohBus, ZenohBus]:
+    settings = BusSettings(connect=[endpoint])
+    return ZenohBus.open(settings), ZenohBus.open(settings)
+
+
+def test_large_frames_arrive_intact_and_in_order(router_endpoint: str) -> None:
+    async def main() -> None:
+        a, b = await _pair(router_endpoint)
+        key = keys.capture_rgbd("c1", "wrist")
+        # Deep enough that the receiver's keep-newest policy keeps all of this burst.
+        from telepick.qos import SENSOR, Qos, QueuePolicy
+
+        qos = Qos(SENSOR.block_when_congested, SENSOR.priority, SENSOR.express, QueuePolicy.KEEP_NEWEST, 64)
+        sub = b.subscribe(key, RGBDFrame, qos=qos)
+        a.publish_raw_prepare(key)
+        assert a.wait_for_matching([key], timeout_s=5)
+        for i in range(20):
+            a.publish(key, _frame(i))
+        got = [await sub.next(10) for _ in range(20)]
+        assert [f.sequence for f in got] == list(range(20))
+        assert got[7] == _frame(7)
+        assert sub.dropped == 0
+        await a.close()
+        await b.close()
+
+    asyncio.run(main())
+
+
+def test_bad_payload_over_the_network_is_dropped_not_fatal(router_endpoint: str) -> None:
+    async def main() -> None:
+        a, b = await _pair(router_endpoint)
+        key = keys.fusion_frame("c1")
+        sub = b.subscribe(key, Health)
+        a.publish_raw_prepare(key)
+        assert a.wait_for_matching([key], timeout_s=5)
+        a.publish_raw(key, b"\xff\xfe truncated", encoding="application/msgpack;system.Health/1")
+        a.publish(key, _health(42))
+        assert (await sub.next(5)).stamp_nanos == 42
+        assert sub.rejected == 1
+        await a.close()
+        await b.close()
+
+    asyncio.run(main())
+
+
+def test_query_serve_with_progress_and_error_replies(router_endpoint: str) -> None:
+    async def main() -> None:
+        a, b = await _pair(router_endpoint)
+
+        async def execute(request: Request) -> AsyncIterator[Health]:
+            asked = request.decode(Health)
+            for i in range(3):
+                await asyncio.sleep(0.01)
+                yield _health(asked.stamp_nanos + i)
+
+        async def refuse(request: Request) -> Health:
+            raise InputError("joint 3 beyond its limit")
+
+        b.serve(keys.robot_execute("c1"), execute)
+        b.serve(keys.planner_pick("c1"), refuse)
+        await asyncio.sleep(0.3)
+        replies = [r.stamp_nanos async for r in a.query(keys.robot_execute("c1"), Health, payload=_health(100))]
+        assert replies == [100, 101, 102]
+        with pytest.raises(QueryError, match="joint 3"):
+            [r async for r in a.query(keys.planner_pick("c1"), Health)]
+        await a.close()
+        await b.close()
+
+    asyncio.run(main())
+
+
+def test_liveliness_through_the_router(router_endpoint: str) -> None:
+    async def main() -> None:
+        a, b = await _pair(router_endpoint)
+        watch = a.watch_liveliness(keys.health("c1"))
+        token = b.declare_token(keys.health("c1", "robot"))
+        change = await watch.next(5)
+        assert (change.key, change.alive) == ("telepick/c1/health/robot", True)
+        assert await a.alive(keys.health("c1")) == ["telepick/c1/health/robot"]
+        token.undeclare()
+        change = await watch.next(5)
+        assert (change.key, change.alive) == ("telepick/c1/health/robot", False)
+        # A session that goes away takes its tokens with it.
+        b.declare_token(keys.health("c1", "fusion"))
+        assert (await watch.next(5)).alive
+        await b.close()
+        assert not (await watch.next(10)).alive
+        await a.close()
+
+    asyncio.run(main())
+
+
+def test_nothing_to_connect_to_is_a_clear_error() -> None:
+    from tests.integration.conftest import free_port  # noqa: F401 - same helper
+
+    with pytest.raises(BusError, match="cannot open"):
+        ZenohBus.open(BusSettings(connect=["tcp/127.0.0.1:1"], mode="client"))
