@@ -3,7 +3,15 @@
 from .base import Message, NDArray, Pose, Struct, array_field, array_from_wire, array_to_wire
 from .perception import Detection, Detections, FrameStats, ObjectTemplate
 from .robot import JointState, RobotMode, SafetyStatus, Trajectory
-from .robot_sim import Body, ExecuteProgress, ExecuteState, GripperCommand, GripperState, StopCommand, World
+from .robot_sim import (
+    Body,
+    ExecuteProgress,
+    ExecuteState,
+    GripperCommand,
+    GripperState,
+    StopCommand,
+    World,
+)
 from .sensors import CameraIntrinsics, Mesh, PointCloud, RGBDFrame
 from .system import Health, LogEvent, ServiceState
 
