@@ -462,7 +462,7 @@ class ZenohBus:
             for reply in self.session.liveliness().get(key, timeout=timeout_s):
                 if reply.ok is not None:
                     found.append(str(reply.ok.key_expr))
-            return sorted(found)
+            return sorted(set(found))
 
         return await asyncio.to_thread(ask)
 

@@ -35,14 +35,9 @@ def _health(stamp: int) -> Health:
     return Health(stamp_nanos=stamp, service="t", state=ServiceState.RUNNING, uptime_s=1.0)
 
 
-async def _pair(endpoint: str) -> tuple[ZenohBus, ZenohBus]:
-    settings = BusSettings(connect=[endpoint])
-    return ZenohBus.open(settings), ZenohBus.open(settings)
-
-
-def test_large_frames_arrive_intact_and_in_order(router_endpoint: str) -> None:
+def test_large_frames_arrive_intact_and_in_order(bus_pair: tuple[ZenohBus, ZenohBus]) -> None:
     async def main() -> None:
-        a, b = await _pair(router_endpoint)
+        a, b = bus_pair
         key = keys.capture_rgbd("c1", "wrist")
         # Deep enough that the receiver's keep-newest policy keeps all of this burst.
         from telepick.qos import SENSOR, Qos, QueuePolicy
@@ -57,15 +52,13 @@ def test_large_frames_arrive_intact_and_in_order(router_endpoint: str) -> None:
         assert [f.sequence for f in got] == list(range(20))
         assert got[7] == _frame(7)
         assert sub.dropped == 0
-        await a.close()
-        await b.close()
 
     asyncio.run(main())
 
 
-def test_bad_payload_over_the_network_is_dropped_not_fatal(router_endpoint: str) -> None:
+def test_bad_payload_over_the_network_is_dropped_not_fatal(bus_pair: tuple[ZenohBus, ZenohBus]) -> None:
     async def main() -> None:
-        a, b = await _pair(router_endpoint)
+        a, b = bus_pair
         key = keys.fusion_frame("c1")
         sub = b.subscribe(key, Health)
         a.publish_raw_prepare(key)
@@ -74,15 +67,13 @@ def test_bad_payload_over_the_network_is_dropped_not_fatal(router_endpoint: str)
         a.publish(key, _health(42))
         assert (await sub.next(5)).stamp_nanos == 42
         assert sub.rejected == 1
-        await a.close()
-        await b.close()
 
     asyncio.run(main())
 
 
-def test_query_serve_with_progress_and_error_replies(router_endpoint: str) -> None:
+def test_query_serve_with_progress_and_error_replies(bus_pair: tuple[ZenohBus, ZenohBus]) -> None:
     async def main() -> None:
-        a, b = await _pair(router_endpoint)
+        a, b = bus_pair
 
         async def execute(request: Request) -> AsyncIterator[Health]:
             asked = request.decode(Health)
@@ -100,15 +91,13 @@ def test_query_serve_with_progress_and_error_replies(router_endpoint: str) -> No
         assert replies == [100, 101, 102]
         with pytest.raises(QueryError, match="joint 3"):
             [r async for r in a.query(keys.planner_pick("c1"), Health)]
-        await a.close()
-        await b.close()
 
     asyncio.run(main())
 
 
-def test_liveliness_through_the_router(router_endpoint: str) -> None:
+def test_liveliness_through_the_router(bus_pair: tuple[ZenohBus, ZenohBus]) -> None:
     async def main() -> None:
-        a, b = await _pair(router_endpoint)
+        a, b = bus_pair
         watch = a.watch_liveliness(keys.health("c1"))
         token = b.declare_token(keys.health("c1", "robot"))
         change = await watch.next(5)

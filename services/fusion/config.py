@@ -1,0 +1,139 @@
+"""Fusion's settings: every default in one place, one model per concern.
+
+The registration defaults are those of the paper's pipeline, which follows Park, Zhou and Koltun's
+coloured ICP: sigma = 0.968, voxel scales 4, 2, 1 cm with at most 50, 30, 14 iterations.
+Override any key from a YAML file or ``TELEPICK_FUSION_<SECTION>__<KEY>`` variables.
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from telepick.config import ServiceSettings
+
+__all__ = [
+    "CoarseConfig",
+    "FusionSettings",
+    "MeshConfig",
+    "ModelConfig",
+    "PreprocessConfig",
+    "RegistrationConfig",
+    "StreamConfig",
+]
+
+Vector3 = tuple[float, float, float]
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class PreprocessConfig(_Section):
+    """From an RGB-D frame to a clean cloud."""
+
+    depth_min_m: float = Field(default=0.1, ge=0, description="Nearer depth is dropped")
+    depth_max_m: float = Field(default=3.0, gt=0, description="Farther depth is dropped")
+    pixel_stride: int = Field(default=1, ge=1, description="Use every k-th row and column")
+    workspace_min_m: Vector3 | None = Field(
+        default=None, description="Pass-through box corner in the world frame (None: no box)"
+    )
+    workspace_max_m: Vector3 | None = None
+    outlier_radius_m: float = Field(default=0.03, gt=0, description="Radius outlier removal radius")
+    outlier_min_neighbours: int = Field(default=6, ge=0, description="Fewer neighbours: outlier")
+    expected_width: int | None = Field(default=None, gt=0, description="Frames of another size are refused")
+    expected_height: int | None = Field(default=None, gt=0)
+
+    @model_validator(mode="after")
+    def _box_complete(self) -> PreprocessConfig:
+        if (self.workspace_min_m is None) != (self.workspace_max_m is None):
+            raise ValueError("workspace_min_m and workspace_max_m come together")
+        if self.depth_min_m >= self.depth_max_m:
+            raise ValueError("depth_min_m must be below depth_max_m")
+        return self
+
+
+class RegistrationConfig(_Section):
+    """Fine alignment: the LM coloured ICP (see telepick.fusion.register)."""
+
+    voxel_sizes_m: list[float] = Field(default=[0.04, 0.02, 0.015], min_length=1)
+    max_iterations: list[int] = Field(default=[50, 30, 14], min_length=1)
+    sigma: float = Field(default=0.968, ge=0, le=1, description="Weight of geometry vs colour")
+    adaptive_sigma: bool = Field(
+        default=True, description="Set sigma per iteration from the residual spreads (inverse variance)"
+    )
+    colour_confidence: float = Field(default=1.0, gt=0, description="Adaptive sigma: trust in colour")
+    correspondence_factor: float = Field(default=1.5, gt=0, description="x voxel = max pair distance")
+    kernel_factor: float = Field(default=0.5, ge=0, description="x pair distance = Huber threshold (0: L2)")
+    colour_kernel: float = Field(default=0.1, ge=0, description="Huber threshold of the colour residual")
+    lm_tau: float = Field(default=1e-4, gt=0, description="Initial damping = tau * max(diag H)")
+    convergence_factor: float = Field(
+        default=0.02, gt=0, description="A scale ends when a step moves points less than this x voxel"
+    )
+    max_source_points: int = Field(default=10000, ge=100, description="Source sub-sample per scale")
+    knn: int = Field(default=10, ge=4, description="Neighbours for normals and colour gradients")
+    normal_radius_factor: float = Field(default=2.0, gt=0, description="x voxel = neighbour radius")
+    texture_threshold: float = Field(
+        default=0.006, ge=0, description="Median intensity change per voxel below which colour is ignored"
+    )
+    fallback_motion_factor: float = Field(default=3.0, gt=0)
+    fallback_fitness_drop: float = Field(default=0.1, ge=0)
+
+    @model_validator(mode="after")
+    def _schedule(self) -> RegistrationConfig:
+        if len(self.voxel_sizes_m) != len(self.max_iterations):
+            raise ValueError("voxel_sizes_m and max_iterations need one entry per scale")
+        return self
+
+
+class CoarseConfig(_Section):
+    """Global alignment (FPFH + RANSAC) when there is no prior or the fine fit is poor."""
+
+    voxel_m: float = Field(default=0.05, gt=0)
+    distance_factor: float = Field(default=1.5, gt=0, description="x voxel = RANSAC inlier distance")
+    max_iterations: int = Field(default=100000, ge=1)
+    confidence: float = Field(default=0.999, gt=0, lt=1)
+    min_fitness: float = Field(
+        default=0.3, ge=0, le=1, description="A fine fit below this is retried from RANSAC"
+    )
+
+
+class ModelConfig(_Section):
+    """The merged cloud of the cell."""
+
+    dedup_radius_m: float = Field(default=0.01, gt=0, description="New points this close to the model are dropped")
+    max_points: int = Field(default=2_000_000, ge=1000, description="Past this the model is thinned")
+    target: Literal["model", "frame"] = Field(
+        default="model", description="Register to the model built so far, or to the previous frame"
+    )
+    target_margin_m: float = Field(default=0.1, ge=0, description="Model crop margin around the frame")
+
+
+class MeshConfig(_Section):
+    """Screened Poisson reconstruction."""
+
+    depth: int = Field(default=9, ge=4, le=12, description="Octree depth")
+    density_quantile: float = Field(default=0.05, ge=0, lt=1, description="Trim the lowest-density share")
+    scale: float = Field(default=1.1, gt=1)
+
+
+class StreamConfig(_Section):
+    """What the service reads and how often it publishes."""
+
+    camera: str = Field(default="*", description="Camera instance chunk of capture/rgbd/<camera>")
+    use_prior: bool = Field(default=True, description="Start from the frame's world_from_camera")
+    cloud_period_s: float = Field(default=1.0, gt=0, description="Least time between model clouds")
+
+
+class FusionSettings(ServiceSettings):
+    """Every setting of the fusion service."""
+
+    service_name: ClassVar[str] = "fusion"
+
+    preprocess: PreprocessConfig = Field(default_factory=PreprocessConfig)
+    registration: RegistrationConfig = Field(default_factory=RegistrationConfig)
+    coarse: CoarseConfig = Field(default_factory=CoarseConfig)
+    model: ModelConfig = Field(default_factory=ModelConfig)
+    mesh: MeshConfig = Field(default_factory=MeshConfig)
+    stream: StreamConfig = Field(default_factory=StreamConfig)

@@ -1,0 +1,484 @@
+"""Fine alignment: our own Levenberg-Marquardt coloured ICP (Park, Zhou and Koltun 2017).
+
+For a source point ``p`` (moved by the current estimate ``T``) and its nearest target point ``q``
+with unit normal ``n``, intensity ``C(q)`` and tangent-plane intensity gradient ``d`` (``d . n = 0``)::
+
+    r_G = (T p - q) . n                       point-to-plane distance (F_G)
+    r_C = C(q) + d . (u - q) - C(p)           continuous colour on q's tangent plane (F_C),
+                                              u = T p projected on that plane, so d . (u - q)
+                                              = d . (T p - q) because d lies in the plane
+    F   = sigma * sum r_G^2 + (1 - sigma) * sum r_C^2
+
+With a left perturbation ``T <- exp(xi) T``, ``xi = (omega, t)``, the Jacobians are
+``J_G = [(T p) x n, n]`` and ``J_C = [(T p) x d, d]``. Each iteration finds correspondences, builds
+the 6x6 normal equations ``H = J^T W J``, ``g = J^T W r`` (``W`` holds sigma and the robust
+kernel's weights) and takes damped steps ``(H + mu I) xi = -g`` with Nielsen's rule for ``mu``:
+a step with gain ratio ``rho > 0`` is taken and ``mu *= max(1/3, 1 - (2 rho - 1)^3)``, otherwise
+``mu *= nu; nu *= 2`` and the step is retried on the same correspondences.
+
+Where the target's colour carries no information (a texture-less surface: the intensity barely
+changes from one voxel to the next) the colour term only adds noise and can pull a good initial
+pose away, so such a target is registered on geometry alone (``sigma = 1``). A result that moves
+much farther than the correspondence distance or loses fitness against its own start is redone
+on geometry alone as well and the better fit is kept. Every result says which path it took.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .cloud import Cloud, transform_points
+from .config import RegistrationConfig
+from .normals import estimate_normals, neighbours, solve_symmetric_3x3
+from .voxelize import voxel_down_sample
+
+__all__ = [
+    "ColouredICP",
+    "RegistrationResult",
+    "Scale",
+    "Target",
+    "colour_gradients",
+    "get_registration",
+    "prepare_target",
+    "se3_exp",
+]
+
+
+@dataclass(frozen=True, slots=True)
+class Scale:
+    """One level of the coarse-to-fine schedule."""
+
+    voxel_m: float
+    max_iterations: int
+
+
+@dataclass(frozen=True, slots=True)
+class Target:
+    """A cloud made ready to be registered against at one voxel scale."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    intensity: np.ndarray
+    gradients: np.ndarray  # (N, 3), tangent to the surface
+    tree: cKDTree
+    voxel_m: float
+    texture: float  # median intensity change across one voxel
+    colour_informative: bool
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+@dataclass(frozen=True, slots=True)
+class RegistrationResult:
+    """The estimate and how it was reached."""
+
+    target_from_source: np.ndarray
+    fitness: float  # share of source points with a correspondence within the finest distance
+    inlier_rmse_m: float  # RMS distance of those correspondences
+    iterations: int  # LM iterations over all scales (taken and retried steps)
+    condition_number: float  # of the last undamped normal equations (6x6)
+    path: str  # "coloured", "geometric:textureless", "coloured>geometric:fallback", ...
+    converged: bool
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """4x4 transform of the increment ``xi = (omega, t)``: rotation by Rodrigues, then translation."""
+    omega, t = xi[:3], xi[3:]
+    theta = float(np.linalg.norm(omega))
+    out = np.eye(4)
+    if theta > 1e-12:
+        k = omega / theta
+        kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+        out[:3, :3] = np.eye(3) + np.sin(theta) * kx + (1.0 - np.cos(theta)) * (kx @ kx)
+    out[:3, 3] = t
+    return out
+
+
+def colour_gradients(
+    points: np.ndarray, normals: np.ndarray, values: np.ndarray, index: np.ndarray
+) -> np.ndarray:
+    """Per-point gradient ``d`` of ``values`` on each point's tangent plane, from its neighbours.
+
+    Least squares over the neighbours ``j`` of ``q``: ``values_j - values_q ~ d . P(q_j - q)``,
+    ``P`` the projection on the tangent plane, with ``d . n = 0`` enforced by a weighted row
+    (as Park et al. do), solved in closed form per point.
+    """
+    nx, ny, nz = normals[:, 0:1], normals[:, 1:2], normals[:, 2:3]
+    ox, oy, oz = (points[:, axis][index] - points[:, axis : axis + 1] for axis in range(3))
+    along = ox * nx + oy * ny + oz * nz
+    ox, oy, oz = ox - along * nx, oy - along * ny, oz - along * nz  # on the tangent plane
+    delta = values[index] - values[:, None]
+    dot = lambda a, b: np.einsum("ij,ij->i", a, b)  # noqa: E731
+    xx, yy, zz = dot(ox, ox), dot(oy, oy), dot(oz, oz)
+    xy, xz, yz = dot(ox, oy), dot(ox, oz), dot(oy, oz)
+    weight = xx + yy + zz + 1e-12  # the constraint row's weight, on the data's scale
+    n0, n1, n2 = normals[:, 0], normals[:, 1], normals[:, 2]
+    entries = (
+        xx + weight * n0 * n0 + 1e-12,
+        yy + weight * n1 * n1 + 1e-12,
+        zz + weight * n2 * n2 + 1e-12,
+        xy + weight * n0 * n1,
+        xz + weight * n0 * n2,
+        yz + weight * n1 * n2,
+    )
+    rhs = np.stack([dot(ox, delta), dot(oy, delta), dot(oz, delta)], axis=1)
+    gradients = solve_symmetric_3x3(entries, rhs)
+    # Remove what the soft constraint left along the normal.
+    gradients -= np.einsum("ni,ni->n", gradients, normals)[:, None] * normals
+    return gradients
+
+
+def prepare_target(
+    cloud: Cloud,
+    *,
+    voxel_m: float,
+    knn: int = 20,
+    normal_radius_factor: float = 2.0,
+    texture_threshold: float = 0.006,
+    downsample: bool = True,
+) -> Target:
+    """Down-sample ``cloud`` to ``voxel_m`` and compute normals, intensity and colour gradients.
+
+    Normals kept in ``cloud`` (e.g. a model's) are reused; else they are estimated and oriented
+    towards ``cloud.viewpoint``. ``texture_threshold`` is the median intensity change across one
+    voxel below which the colour term is considered uninformative.
+    """
+    down = voxel_down_sample(cloud, voxel_m) if downsample else cloud
+    points = down.points
+    tree = cKDTree(points)
+    index = neighbours(tree, points, k=knn, radius_m=normal_radius_factor * voxel_m)
+    normals = down.normals
+    if normals is None:
+        normals = estimate_normals(points, index, viewpoint=down.viewpoint)
+    values = down.intensity()
+    if down.colours is None:
+        gradients = np.zeros_like(points)
+        texture = 0.0
+    else:
+        gradients = colour_gradients(points, normals, values, index)
+        texture = float(np.median(np.linalg.norm(gradients, axis=1))) * voxel_m
+    return Target(
+        points, normals, values, gradients, tree, voxel_m, texture, texture >= texture_threshold
+    )
+
+
+class ColouredICP:
+    """Coarse-to-fine LM coloured ICP of a source cloud against prepared targets.
+
+    Parameters are explicit (no config object): ``sigma`` weighs geometry against colour; with
+    ``adaptive_sigma`` it is instead set at every iteration from the residuals' robust spreads
+    ``s_G``, ``s_C`` as ``s_C^2 / (s_C^2 + colour_confidence * s_G^2)`` (inverse-variance
+    weighting, colour trusted ``colour_confidence`` times more than its spread says),
+    ``correspondence_factor`` times a scale's voxel is the largest correspondence distance,
+    ``kernel_factor`` times that distance is the Huber threshold of the geometric residual
+    (``colour_kernel`` of the colour residual; 0 disables a kernel), ``max_source_points``
+    sub-samples the source at each scale, ``lm_tau`` starts the damping at ``tau * max(diag H)``,
+    and a scale is done when a step moves the points by less than ``convergence_factor`` voxels
+    (``|t| + r |omega|``, ``r`` the source's RMS radius).
+    """
+
+    def __init__(
+        self,
+        *,
+        scales: Sequence[Scale],
+        sigma: float = 0.968,
+        adaptive_sigma: bool = True,
+        colour_confidence: float = 1.0,
+        correspondence_factor: float = 1.5,
+        kernel_factor: float = 0.5,
+        colour_kernel: float = 0.1,
+        lm_tau: float = 1e-4,
+        convergence_factor: float = 0.02,
+        max_source_points: int = 10000,
+        knn: int = 10,
+        normal_radius_factor: float = 2.0,
+        texture_threshold: float = 0.006,
+        fallback_motion_factor: float = 3.0,
+        fallback_fitness_drop: float = 0.1,
+    ) -> None:
+        if not 0.0 <= sigma <= 1.0:
+            raise ValueError(f"sigma must lie in [0, 1], got {sigma}")
+        if not scales:
+            raise ValueError("at least one scale is needed")
+        self.scales = list(scales)
+        self.sigma = sigma
+        self.adaptive_sigma = adaptive_sigma
+        self.colour_confidence = colour_confidence
+        self.correspondence_factor = correspondence_factor
+        self.kernel_factor = kernel_factor
+        self.colour_kernel = colour_kernel
+        self.lm_tau = lm_tau
+        self.convergence_factor = convergence_factor
+        self.max_source_points = max_source_points
+        self.knn = knn
+        self.normal_radius_factor = normal_radius_factor
+        self.texture_threshold = texture_threshold
+        self.fallback_motion_factor = fallback_motion_factor
+        self.fallback_fitness_drop = fallback_fitness_drop
+
+    # Public interface -----------------------------------------------------------------------
+    def prepare_targets(self, cloud: Cloud) -> list[Target]:
+        """The target pyramid of ``cloud``, coarsest first; each level from the finer one."""
+        targets: list[Target] = []
+        level = cloud
+        for scale in sorted(self.scales, key=lambda s: s.voxel_m):
+            target = self._prepare(level, scale.voxel_m)
+            targets.append(target)
+            level = Cloud(target.points, _colours_of(level, target), target.normals, cloud.viewpoint)
+        return targets[::-1]
+
+    def prepare_sources(self, cloud: Cloud) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(points, intensity) of ``cloud`` at each scale, coarsest first, sub-sampled."""
+        levels: list[tuple[np.ndarray, np.ndarray]] = []
+        level = cloud
+        for scale in sorted(self.scales, key=lambda s: s.voxel_m):
+            level = voxel_down_sample(level, scale.voxel_m)
+            points, values = level.points, level.intensity()
+            if len(points) > self.max_source_points:
+                pick = np.random.default_rng(0).choice(len(points), self.max_source_points, replace=False)
+                points, values = points[pick], values[pick]
+            levels.append((points, values))
+        return levels[::-1]
+
+    def register(
+        self, source: Cloud, target: Cloud | Sequence[Target], initial: np.ndarray | None = None
+    ) -> RegistrationResult:
+        """``target_from_source`` that aligns ``source`` to ``target`` (a cloud or prepared pyramid)."""
+        targets = self.prepare_targets(target) if isinstance(target, Cloud) else list(target)
+        if len(targets) != len(self.scales):
+            raise ValueError(f"{len(targets)} prepared targets for {len(self.scales)} scales")
+        sources = self.prepare_sources(source)
+        return self.register_prepared(sources, targets, initial)
+
+    def register_prepared(
+        self,
+        sources: Sequence[tuple[np.ndarray, np.ndarray]],
+        targets: Sequence[Target],
+        initial: np.ndarray | None = None,
+    ) -> RegistrationResult:
+        """Register prepared source levels against prepared target levels (both coarsest first)."""
+        start = np.eye(4) if initial is None else np.asarray(initial, dtype=np.float64)
+        finest = targets[-1]
+        start_fitness, _ = self._fit(sources[-1][0], finest, start)
+        informative = finest.colour_informative and self.sigma < 1.0
+        result = self._run(sources, targets, start, use_colour=informative)
+        if not informative:
+            return _with_path(result, "geometric:textureless" if self.sigma < 1.0 else "geometric")
+        moved = float(np.linalg.norm(result.target_from_source[:3, 3] - start[:3, 3]))
+        limit = self.fallback_motion_factor * self.correspondence_factor * targets[0].voxel_m
+        if moved > limit or result.fitness < start_fitness - self.fallback_fitness_drop:
+            geometric = self._run(sources, targets, start, use_colour=False)
+            better = geometric.fitness >= result.fitness or moved > limit
+            chosen = geometric if better else result
+            return _with_path(
+                chosen,
+                "coloured>geometric:fallback" if better else "coloured",
+                iterations=result.iterations + geometric.iterations,
+            )
+        return result
+
+    # Private interface ----------------------------------------------------------------------
+    def _prepare(self, cloud: Cloud, voxel_m: float) -> Target:
+        return prepare_target(
+            cloud,
+            voxel_m=voxel_m,
+            knn=self.knn,
+            normal_radius_factor=self.normal_radius_factor,
+            texture_threshold=self.texture_threshold,
+        )
+
+    def _run(
+        self,
+        sources: Sequence[tuple[np.ndarray, np.ndarray]],
+        targets: Sequence[Target],
+        start: np.ndarray,
+        *,
+        use_colour: bool,
+    ) -> RegistrationResult:
+        sigma = self.sigma if use_colour else 1.0
+        schedule = sorted(self.scales, key=lambda s: -s.voxel_m)
+        pose = start.copy()
+        iterations = 0
+        condition = float("inf")
+        converged = False
+        for scale, (src, src_values), target in zip(schedule, sources, targets, strict=True):
+            pose, used, condition, converged = self._lm(
+                src, src_values, target, pose, sigma=sigma, max_iterations=scale.max_iterations
+            )
+            iterations += used
+        fitness, rmse = self._fit(sources[-1][0], targets[-1], pose)
+        path = "coloured" if use_colour else "geometric"
+        return RegistrationResult(pose, fitness, rmse, iterations, condition, path, converged)
+
+    def _fit(self, points: np.ndarray, target: Target, pose: np.ndarray) -> tuple[float, float]:
+        """Fitness and inlier RMSE of ``points`` moved by ``pose`` at the target's distance."""
+        if len(points) == 0:
+            return 0.0, 0.0
+        distance, _ = target.tree.query(
+            transform_points(pose, points),
+            distance_upper_bound=self.correspondence_factor * target.voxel_m,
+            workers=-1,
+        )
+        inlier = np.isfinite(distance)
+        if not inlier.any():
+            return 0.0, 0.0
+        return float(inlier.mean()), float(np.sqrt(np.mean(distance[inlier] ** 2)))
+
+    def _lm(
+        self,
+        points: np.ndarray,
+        values: np.ndarray,
+        target: Target,
+        pose: np.ndarray,
+        *,
+        sigma: float,
+        max_iterations: int,
+    ) -> tuple[np.ndarray, int, float, bool]:
+        """LM at one scale; returns (pose, iterations, condition number, converged)."""
+        max_distance = self.correspondence_factor * target.voxel_m
+        huber_g = self.kernel_factor * max_distance
+        huber_c = self.colour_kernel
+        radius = float(np.sqrt(np.mean(np.sum((points - points.mean(axis=0)) ** 2, axis=1))))
+        tolerance = self.convergence_factor * target.voxel_m
+        mu = -1.0
+        nu = 2.0
+        condition = float("inf")
+        iterations = 0
+        while iterations < max_iterations:
+            # Correspondences: nearest target point within the scale's distance.
+            moved = transform_points(pose, points)
+            distance, index = target.tree.query(moved, distance_upper_bound=max_distance, workers=-1)
+            valid = np.isfinite(distance)
+            if valid.sum() < 6:
+                return pose, iterations, condition, False
+            p = moved[valid]
+            j = index[valid]
+            q, n, d = target.points[j], target.normals[j], target.gradients[j]
+            c_q, c_p = target.intensity[j], values[valid]
+            # Residuals and robust (Huber) weights, fixed for the damped steps on these pairs.
+            r_g, r_c = _residuals(p, q, n, d, c_q, c_p, sigma)
+            if self.adaptive_sigma and r_c is not None:
+                sigma = _balanced_sigma(r_g, r_c, self.colour_confidence)
+            w_g = sigma * _huber_weights(r_g, huber_g)
+            w_c = (1.0 - sigma) * _huber_weights(r_c, huber_c) if sigma < 1.0 else None
+            # Normal equations H xi = -g of the weighted least squares.
+            j_g = np.hstack([np.cross(p, n), n])
+            h = j_g.T @ (j_g * w_g[:, None])
+            g = j_g.T @ (w_g * r_g)
+            cost = 0.5 * float(np.dot(w_g, r_g * r_g))
+            if w_c is not None:
+                j_c = np.hstack([np.cross(p, d), d])
+                h += j_c.T @ (j_c * w_c[:, None])
+                g += j_c.T @ (w_c * r_c)
+                cost += 0.5 * float(np.dot(w_c, r_c * r_c))
+            condition = float(np.linalg.cond(h))
+            if mu < 0:
+                mu = self.lm_tau * float(np.max(np.diag(h)))
+            # Damped steps until one lowers the cost on these correspondences (Nielsen's rule).
+            accepted = False
+            while iterations < max_iterations:
+                iterations += 1
+                try:
+                    xi = np.linalg.solve(h + mu * np.eye(6), -g)
+                except np.linalg.LinAlgError:
+                    mu *= nu
+                    nu *= 2.0
+                    continue
+                increment = se3_exp(xi)
+                r_g_new, r_c_new = _residuals(
+                    transform_points(increment, p), q, n, d, c_q, c_p, sigma
+                )
+                cost_new = 0.5 * float(np.dot(w_g, r_g_new * r_g_new))
+                if w_c is not None:
+                    cost_new += 0.5 * float(np.dot(w_c, r_c_new * r_c_new))
+                predicted = 0.5 * float(xi @ (mu * xi - g))
+                rho = (cost - cost_new) / predicted if predicted > 0 else -1.0
+                if rho > 0:
+                    pose = increment @ pose
+                    mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+                    nu = 2.0
+                    accepted = True
+                    break
+                mu *= nu
+                nu *= 2.0
+            if not accepted:
+                return pose, iterations, condition, False
+            if float(np.linalg.norm(xi[3:]) + radius * np.linalg.norm(xi[:3])) < tolerance:
+                return pose, iterations, condition, True
+        return pose, iterations, condition, False
+
+
+def _residuals(
+    p: np.ndarray,
+    q: np.ndarray,
+    n: np.ndarray,
+    d: np.ndarray,
+    c_q: np.ndarray,
+    c_p: np.ndarray,
+    sigma: float,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    diff = p - q
+    r_g = np.einsum("ij,ij->i", diff, n)
+    r_c = c_q + np.einsum("ij,ij->i", diff, d) - c_p if sigma < 1.0 else None
+    return r_g, r_c
+
+
+def _balanced_sigma(r_g: np.ndarray, r_c: np.ndarray, colour_confidence: float) -> float:
+    """Inverse-variance balance of the two terms from their median absolute residuals."""
+    s_g = float(np.median(np.abs(r_g))) + 1e-9
+    s_c = float(np.median(np.abs(r_c))) + 1e-9
+    return s_c * s_c / (s_c * s_c + colour_confidence * s_g * s_g)
+
+
+def _huber_weights(residuals: np.ndarray, threshold: float) -> np.ndarray:
+    """IRLS weights of the Huber kernel (1 inside the threshold); all ones if it is 0."""
+    if threshold <= 0:
+        return np.ones_like(residuals)
+    magnitude = np.abs(residuals)
+    return np.where(magnitude <= threshold, 1.0, threshold / np.maximum(magnitude, 1e-300))
+
+
+def _colours_of(level: Cloud, target: Target) -> np.ndarray | None:
+    """Colours matching a target's points (re-derived from its intensity as grey)."""
+    if level.colours is None:
+        return None
+    grey = np.clip(np.rint(target.intensity * 255.0), 0, 255).astype(np.uint8)
+    return np.repeat(grey[:, None], 3, axis=1)
+
+
+def _with_path(result: RegistrationResult, path: str, *, iterations: int | None = None) -> RegistrationResult:
+    return RegistrationResult(
+        result.target_from_source,
+        result.fitness,
+        result.inlier_rmse_m,
+        result.iterations if iterations is None else iterations,
+        result.condition_number,
+        path,
+        result.converged,
+    )
+
+
+def get_registration(config: RegistrationConfig) -> ColouredICP:
+    """Our registration as the settings describe it."""
+    return ColouredICP(
+        scales=[Scale(v, i) for v, i in zip(config.voxel_sizes_m, config.max_iterations, strict=True)],
+        sigma=config.sigma,
+        adaptive_sigma=config.adaptive_sigma,
+        colour_confidence=config.colour_confidence,
+        correspondence_factor=config.correspondence_factor,
+        kernel_factor=config.kernel_factor,
+        colour_kernel=config.colour_kernel,
+        lm_tau=config.lm_tau,
+        convergence_factor=config.convergence_factor,
+        max_source_points=config.max_source_points,
+        knn=config.knn,
+        normal_radius_factor=config.normal_radius_factor,
+        texture_threshold=config.texture_threshold,
+        fallback_motion_factor=config.fallback_motion_factor,
+        fallback_fitness_drop=config.fallback_fitness_drop,
+    )

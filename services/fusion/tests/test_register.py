@@ -1,0 +1,113 @@
+"""The LM coloured ICP: grey scale, gradients, normals, and known motions on real frames."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from telepick.datasets import load_frame
+from telepick.fusion.cloud import Cloud, intensity
+from telepick.fusion.config import RegistrationConfig
+from telepick.fusion.normals import smallest_eigenvectors
+from telepick.fusion.preprocess import points_from_rgbd
+from telepick.fusion.register import colour_gradients, get_registration, se3_exp
+from telepick.transforms import rotation_angle_deg
+
+
+def cloud_of(dataset, index: int) -> Cloud:
+    return points_from_rgbd(load_frame(dataset, index), depth_min_m=0.1, depth_max_m=3.0)
+
+
+def truth(dataset, i: int, j: int) -> np.ndarray:
+    """camera_i_from_camera_j from the data set's ground truth."""
+    gt = dataset.groundtruth
+    return np.linalg.inv(gt[dataset.frames[i].timestamp]) @ gt[dataset.frames[j].timestamp]
+
+
+def errors(estimate: np.ndarray, expected: np.ndarray) -> tuple[float, float]:
+    e = np.linalg.inv(expected) @ estimate
+    return float(np.linalg.norm(e[:3, 3])), rotation_angle_deg(e)
+
+
+def test_grey_scale_is_the_bt601_luma() -> None:
+    colours = np.array([[255, 0, 0], [0, 255, 0], [0, 0, 255], [10, 200, 30]], dtype=np.uint8)
+    expected = (0.299 * colours[:, 0] + 0.587 * colours[:, 1] + 0.114 * colours[:, 2]) / 255.0
+    np.testing.assert_allclose(intensity(colours), expected, rtol=1e-12)
+    np.testing.assert_allclose(intensity(colours)[:3], [0.299, 0.587, 0.114])
+    assert intensity(np.full((1, 3), 255, np.uint8))[0] == pytest.approx(1.0)
+
+
+def test_closed_form_normals_match_eigh() -> None:
+    rng = np.random.default_rng(1)
+    a = rng.normal(size=(500, 3, 5))
+    m = a @ a.transpose(0, 2, 1)
+    ours = smallest_eigenvectors(m)
+    _, vectors = np.linalg.eigh(m)
+    reference = vectors[:, :, 0]
+    np.testing.assert_allclose(np.abs(np.einsum("ij,ij->i", ours, reference)), 1.0, atol=1e-6)
+
+
+def test_colour_gradient_of_a_ramp_on_a_plane() -> None:
+    from scipy.spatial import cKDTree
+
+    from telepick.fusion.normals import neighbours
+
+    rng = np.random.default_rng(2)
+    xy = rng.uniform(-0.2, 0.2, size=(3000, 2))
+    points = np.column_stack([xy, np.zeros(len(xy))])
+    values = 0.5 + 2.0 * xy[:, 0] - 1.0 * xy[:, 1]  # d = (2, -1, 0) per metre
+    normals = np.tile([0.0, 0.0, 1.0], (len(points), 1))
+    index = neighbours(cKDTree(points), points, k=10, radius_m=0.05)
+    gradients = colour_gradients(points, normals, values, index)
+    np.testing.assert_allclose(np.median(gradients, axis=0), [2.0, -1.0, 0.0], atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("xi", "textureless"),
+    [
+        (np.array([0.02, -0.03, 0.01, 0.03, -0.02, 0.01]), False),
+        (np.array([-0.01, 0.02, 0.03, -0.04, 0.01, 0.02]), True),
+    ],
+)
+def test_recovers_a_known_motion_of_a_real_frame(kitchen, xi: np.ndarray, textureless: bool) -> None:
+    """A real frame moved by ~2 degrees and ~4 cm is put back (texture-less: geometry alone)."""
+    target = cloud_of(kitchen, 0)
+    if textureless:
+        target = Cloud(target.points, np.full_like(target.colours, 140), None, target.viewpoint)
+    target_from_source = se3_exp(xi)
+    source = target.transformed(np.linalg.inv(target_from_source))
+    result = get_registration(RegistrationConfig()).register(source, target)
+    t_err, r_err = errors(result.target_from_source, target_from_source)
+    assert t_err < 2e-3 and r_err < 0.1, (t_err, r_err, result)
+    assert result.path == ("geometric:textureless" if textureless else "coloured")
+    assert result.fitness > 0.9 and result.inlier_rmse_m < 0.01
+    assert result.iterations > 0 and np.isfinite(result.condition_number) and result.condition_number >= 1
+
+
+@pytest.mark.parametrize(("i", "j", "t_tol", "r_tol"), [(0, 6, 0.01, 0.5), (30, 36, 0.01, 0.5)])
+def test_recovers_ground_truth_motion_between_kitchen_frames(kitchen, i, j, t_tol, r_tol) -> None:
+    result = get_registration(RegistrationConfig()).register(cloud_of(kitchen, j), cloud_of(kitchen, i))
+    t_err, r_err = errors(result.target_from_source, truth(kitchen, i, j))
+    assert t_err < t_tol and r_err < r_tol, (t_err, r_err)
+
+
+def test_recovers_ground_truth_motion_of_the_living_room(livingroom) -> None:
+    """Synthetic depth: frame 4 onto frame 0 (5 cm apart) within a millimetre."""
+    result = get_registration(RegistrationConfig()).register(cloud_of(livingroom, 4), cloud_of(livingroom, 0))
+    t_err, r_err = errors(result.target_from_source, truth(livingroom, 0, 4))
+    assert t_err < 1e-3 and r_err < 0.05, (t_err, r_err)
+
+
+def test_fixed_sigma_and_geometry_only_also_converge(livingroom) -> None:
+    expected = truth(livingroom, 0, 2)
+    source, target = cloud_of(livingroom, 2), cloud_of(livingroom, 0)
+    for config in (RegistrationConfig(adaptive_sigma=False), RegistrationConfig(sigma=1.0)):
+        result = get_registration(config).register(source, target)
+        t_err, r_err = errors(result.target_from_source, expected)
+        assert t_err < 2e-3 and r_err < 0.1, (config, t_err, r_err)
+    assert get_registration(RegistrationConfig(sigma=1.0)).register(source, target).path == "geometric"
+
+
+def test_rejects_a_bad_schedule() -> None:
+    with pytest.raises(ValueError):
+        RegistrationConfig(voxel_sizes_m=[0.04, 0.02], max_iterations=[10])

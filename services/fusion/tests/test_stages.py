@@ -1,0 +1,135 @@
+"""Pre-processing, voxels, duplicate removal, the model, Poisson meshes and RPE."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from telepick.datasets import load_frame
+from telepick.fusion.cloud import Cloud
+from telepick.fusion.dedup import new_point_mask
+from telepick.fusion.mesh import is_watertight, poisson_mesh
+from telepick.fusion.metrics import rpe_from_trajectories
+from telepick.fusion.model import Model
+from telepick.fusion.preprocess import pass_through, points_from_rgbd, radius_outlier_removal
+from telepick.fusion.register import se3_exp
+from telepick.fusion.voxelize import voxel_down_sample
+from telepick.messages import CameraIntrinsics, RGBDFrame
+
+
+def frame(depth: np.ndarray, *, scale: float = 1000.0) -> RGBDFrame:
+    h, w = depth.shape
+    return RGBDFrame(
+        stamp_nanos=1,
+        sequence=0,
+        colour=np.full((h, w, 3), 100, np.uint8),
+        depth=depth.astype(np.uint16),
+        depth_scale=scale,
+        intrinsics=CameraIntrinsics(width=w, height=h, fx=100.0, fy=100.0, cx=w / 2, cy=h / 2),
+    )
+
+
+def test_back_projection_follows_the_pinhole_model() -> None:
+    depth = np.zeros((40, 60), np.uint16)
+    depth[10, 50] = 2000  # 2 m at u = 50, v = 10
+    depth[0, 0] = 9000  # beyond the range
+    cloud = points_from_rgbd(frame(depth), depth_min_m=0.1, depth_max_m=3.0)
+    np.testing.assert_allclose(cloud.points, [[(50 - 30) * 2.0 / 100, (10 - 20) * 2.0 / 100, 2.0]])
+
+
+def test_pass_through_and_radius_outliers() -> None:
+    rng = np.random.default_rng(0)
+    dense = rng.uniform(0, 0.1, size=(500, 3))
+    lonely = np.array([[1.0, 1.0, 1.0]])
+    cloud = Cloud(np.vstack([dense, lonely]))
+    kept = radius_outlier_removal(cloud, radius_m=0.05, min_neighbours=5)
+    assert len(kept) == 500 and not np.any(np.all(kept.points == lonely, axis=1))
+    boxed = pass_through(cloud, np.zeros(3), np.full(3, 0.05))
+    assert len(boxed) > 0 and np.all(boxed.points <= 0.05)
+
+
+def test_voxel_down_sampling_averages_each_voxel() -> None:
+    points = np.array([[0.001, 0.001, 0.001], [0.003, 0.003, 0.003], [0.5, 0.5, 0.5]])
+    colours = np.array([[0, 0, 0], [200, 100, 50], [10, 10, 10]], np.uint8)
+    down = voxel_down_sample(Cloud(points, colours), 0.01)
+    assert len(down) == 2
+    np.testing.assert_allclose(down.points[0], [0.002] * 3)
+    np.testing.assert_array_equal(down.colours[0], [100, 50, 25])
+
+
+def min_spacing(points: np.ndarray) -> float:
+    distance, _ = cKDTree(points).query(points, k=2)
+    return float(distance[:, 1].min())
+
+
+def test_duplicate_removal_keeps_points_a_radius_apart_across_frames(kitchen) -> None:
+    """Three real frames at their true poses merged: no two model points closer than the radius."""
+    radius = 0.01
+    model = Model(dedup_radius_m=radius, max_points=10_000_000)
+    for index in (0, 5, 10):
+        raw = points_from_rgbd(load_frame(kitchen, index), depth_min_m=0.1, depth_max_m=3.0)
+        # Deliberately finer than the radius so that duplicates inside one frame exist too.
+        cloud = voxel_down_sample(raw, radius / 2)
+        pose = kitchen.groundtruth[kitchen.frames[index].timestamp]
+        before = len(model)
+        added = model.merge(cloud.transformed(pose))
+        assert 0 < added < len(cloud) and len(model) == before + added
+    assert min_spacing(model.points) >= radius
+
+
+def test_duplicate_removal_on_random_points() -> None:
+    rng = np.random.default_rng(3)
+    model = rng.uniform(0, 0.3, size=(2000, 3))
+    model = model[new_point_mask(model, np.empty((0, 3)), radius_m=0.02)]
+    assert min_spacing(model) >= 0.02
+    new = rng.uniform(0, 0.3, size=(2000, 3))
+    keep = new_point_mask(new, model, radius_m=0.02)
+    merged = np.vstack([model, new[keep]])
+    assert min_spacing(merged) >= 0.02
+    assert keep.sum() < len(new)
+
+
+def test_the_model_stays_bounded() -> None:
+    rng = np.random.default_rng(4)
+    model = Model(dedup_radius_m=0.001, max_points=2000)
+    for _ in range(5):
+        model.merge(Cloud(rng.uniform(0, 1, size=(1500, 3)), np.zeros((1500, 3), np.uint8)))
+    assert len(model) <= 2000 and model.spacing_m > 0.001
+
+
+def sphere(n: int = 4000, radius: float = 0.1) -> Cloud:
+    rng = np.random.default_rng(5)
+    directions = rng.normal(size=(n, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    return Cloud(directions * radius, np.full((n, 3), 150, np.uint8), directions)
+
+
+def test_poisson_is_watertight_where_the_input_is() -> None:
+    mesh = poisson_mesh(sphere(), depth=6, density_quantile=0.0)
+    assert is_watertight(mesh) and len(mesh.triangles) > 100
+    o3d_mesh = mesh.to_open3d()
+    assert o3d_mesh.is_edge_manifold(allow_boundary_edges=False) and o3d_mesh.is_vertex_manifold()
+    radii = np.linalg.norm(mesh.vertices, axis=1)
+    assert abs(np.median(radii) - 0.1) < 0.005
+
+
+def test_poisson_trimming_removes_the_invented_surface() -> None:
+    """A half sphere: Poisson closes it, trimming the low-density part opens it again."""
+    half = sphere()
+    half = half.select(half.points[:, 2] > 0)
+    closed = poisson_mesh(half, depth=6, density_quantile=0.0)
+    trimmed = poisson_mesh(half, depth=6, density_quantile=0.2)
+    assert len(trimmed.vertices) < len(closed.vertices)
+    assert not is_watertight(trimmed)
+    with pytest.raises(ValueError):
+        poisson_mesh(Cloud(half.points), depth=6)
+
+
+def test_rpe_is_zero_for_the_truth_and_sees_a_step() -> None:
+    poses = np.array([se3_exp(np.array([0, 0, 0.01 * i, 0.1 * i, 0, 0])) for i in range(5)])
+    assert rpe_from_trajectories(poses, poses).translation_rmse_m == pytest.approx(0.0, abs=1e-12)
+    shifted = poses.copy()
+    shifted[3:, 0, 3] += 0.02  # one relative motion off by 2 cm
+    rpe = rpe_from_trajectories(poses, shifted)
+    assert rpe.pairs == 4 and rpe.translation_rmse_m == pytest.approx(0.01, rel=1e-6)

@@ -1,0 +1,45 @@
+"""Approximate voxel down-sampling: one averaged point per occupied voxel, by hashing."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .cloud import Cloud
+
+__all__ = ["voxel_down_sample", "voxel_keys"]
+
+
+def voxel_keys(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """One int64 key per point naming its voxel (21 bits per axis, about +-10 km at 1 cm)."""
+    cells = np.floor(points / voxel_m).astype(np.int64) + (1 << 20)
+    return (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]
+
+
+def voxel_down_sample(cloud: Cloud, voxel_m: float) -> Cloud:
+    """The centroid (and mean colour and normal) of the points in each occupied voxel.
+
+    Approximate in the PCL sense: voxels are found by hashing, not by an octree, and the output
+    order follows the sorted keys.
+    """
+    if len(cloud) == 0:
+        return cloud
+    _, inverse, counts = np.unique(voxel_keys(cloud.points, voxel_m), return_inverse=True, return_counts=True)
+    n = len(counts)
+    weight = 1.0 / counts
+
+    def mean(values: np.ndarray) -> np.ndarray:
+        out = np.empty((n, values.shape[1]))
+        for axis in range(values.shape[1]):
+            out[:, axis] = np.bincount(inverse, values[:, axis], minlength=n) * weight
+        return out
+
+    points = mean(cloud.points)
+    colours = None
+    if cloud.colours is not None:
+        colours = np.clip(np.rint(mean(cloud.colours.astype(np.float64))), 0, 255).astype(np.uint8)
+    normals = None
+    if cloud.normals is not None:
+        normals = mean(cloud.normals)
+        length = np.linalg.norm(normals, axis=1, keepdims=True)
+        normals /= np.where(length > 0, length, 1.0)
+    return Cloud(points, colours, normals, cloud.viewpoint)
