@@ -14,6 +14,7 @@ __all__ = [
     "SERVICES",
     "capture_rgbd",
     "detector_detections",
+    "detector_initialize",
     "fusion_cloud",
     "fusion_frame",
     "fusion_mesh",
@@ -22,6 +23,8 @@ __all__ = [
     "key",
     "log",
     "objectdb_change",
+    "objectdb_delete",
+    "objectdb_list",
     "objectdb_object",
     "planner_pick",
     "planner_place",
@@ -87,6 +90,10 @@ def detector_detections(cell: str) -> str:
     return key(cell, "detector", "detections")
 
 
+def detector_initialize(cell: str) -> str:
+    return key(cell, "detector", "initialize")
+
+
 # objectdb
 def objectdb_object(cell: str, name: str = "*") -> str:
     return key(cell, "objectdb", "objects", name)
@@ -94,6 +101,14 @@ def objectdb_object(cell: str, name: str = "*") -> str:
 
 def objectdb_change(cell: str) -> str:
     return key(cell, "objectdb", "change")
+
+
+def objectdb_list(cell: str) -> str:
+    return key(cell, "objectdb", "list")
+
+
+def objectdb_delete(cell: str, name: str = "*") -> str:
+    return key(cell, "objectdb", "delete", name)
 
 
 # planner

@@ -1,6 +1,8 @@
 """Every message on the bus, one pydantic model per payload schema."""
 
 from .base import Message, NDArray, Pose, Struct, array_field, array_from_wire, array_to_wire
+from .detector import DetectRequest
+from .objectdb import ObjectChange, ObjectInfo, ObjectList
 from .perception import Detection, Detections, FrameStats, ObjectTemplate
 from .robot import JointState, RobotMode, SafetyStatus, Trajectory
 from .robot_sim import (
@@ -18,6 +20,7 @@ from .system import Health, LogEvent, ServiceState
 __all__ = [
     "Body",
     "CameraIntrinsics",
+    "DetectRequest",
     "Detection",
     "Detections",
     "ExecuteProgress",
@@ -31,6 +34,9 @@ __all__ = [
     "Mesh",
     "Message",
     "NDArray",
+    "ObjectChange",
+    "ObjectInfo",
+    "ObjectList",
     "ObjectTemplate",
     "PointCloud",
     "Pose",

@@ -120,4 +120,4 @@ def test_nothing_to_connect_to_is_a_clear_error() -> None:
     from tests.integration.conftest import free_port  # noqa: F401 - same helper
 
     with pytest.raises(BusError, match="cannot open"):
-        ZenohBus.open(BusSettings(connect=["tcp/127.0.0.1:1"], mode="client"))
+        ZenohBus.open(BusSettings(connect=["tcp/127.0.0.1:1"], mode="client", connect_timeout_s=0))

@@ -1,0 +1,215 @@
+"""``telepick bench detection``: ours vs Open3D FPFH + RANSAC + ICP on the same twin scenes.
+
+Scenes come from :mod:`telepick.detector.scenes` (single views and fused scans, seeds 0..N-1,
+3-8 objects, camera elevation varied for occlusion). A detection is correct when its MSSD (the
+largest distance any model vertex moves between the estimated and the true pose; symmetries are
+not folded in yet, so a symmetric part posed by a symmetry counts as wrong) is below 0.1 x the
+object's diameter. Printed: recall, precision, mean translation/rotation error of the correct
+ones and time per scene for both methods, the paper's Table 1 in form (keypoints on model and
+scene, ISS vs Harris-3D), and with ``--instances N`` the time of a 10-template request shared by
+N worker processes against one.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+
+from telepick.objectdb.files import load_model
+from telepick.robot.assets import asset_path, object_catalogue, read_mesh
+
+from .detector import Detector
+from .keypoints import iss_keypoints
+from .scenes import TwinScene, make_scene
+from .surface import downsample
+
+__all__ = ["baseline_detect", "mssd", "run_bench", "score"]
+
+
+def mssd(vertices: np.ndarray, estimate: np.ndarray, truth: np.ndarray) -> float:
+    """Largest distance a model vertex moves between two poses (no symmetries folded in)."""
+    a = vertices @ estimate[:3, :3].T + estimate[:3, 3]
+    b = vertices @ truth[:3, :3].T + truth[:3, 3]
+    return float(np.max(np.linalg.norm(a - b, axis=1)))
+
+
+def _errors(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    translation = float(np.linalg.norm(estimate[:3, 3] - truth[:3, 3]))
+    r = estimate[:3, :3].T @ truth[:3, :3]
+    return translation, float(np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1))))
+
+
+def score(scene: TwinScene, detections: list[tuple[str, np.ndarray]], meshes: dict[str, np.ndarray]) -> dict:
+    """Greedy one-to-one matching of detections to truth by MSSD < 0.1 diameter."""
+    used: set[int] = set()
+    correct, errors = 0, []
+    for name, pose in detections:
+        vertices = meshes[name]
+        diameter = float(np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0)))
+        best, best_i = np.inf, -1
+        for i, obj in enumerate(scene.objects):
+            if obj.name == name and i not in used:
+                d = mssd(vertices, pose, obj.world_from_object)
+                if d < best:
+                    best, best_i = d, i
+        if best_i >= 0 and best < 0.1 * diameter:
+            used.add(best_i)
+            correct += 1
+            errors.append(_errors(pose, scene.objects[best_i].world_from_object))
+    return {"truth": len(scene.objects), "detections": len(detections), "correct": correct, "errors": errors}
+
+
+def baseline_detect(scene: TwinScene, templates: dict[str, tuple[np.ndarray, np.ndarray]], *, voxel_m: float = 0.004,
+                    max_instances: int = 2) -> list[tuple[str, np.ndarray]]:
+    """Open3D FPFH + RANSAC (feature matching) + point-to-plane ICP, instances found one by one."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+
+    def prepared(points: np.ndarray, normals: np.ndarray) -> tuple:
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+        cloud.normals = o3d.utility.Vector3dVector(normals)
+        feature = reg.compute_fpfh_feature(cloud, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel_m, max_nn=100))
+        return cloud, feature
+
+    down = downsample(scene.points, voxel_m, normals=scene.normals)
+    found: list[tuple[str, np.ndarray]] = []
+    for name, (points, normals) in templates.items():
+        t = downsample(points, voxel_m, normals=normals)
+        source, source_f = prepared(t.points, t.normals)
+        remaining = np.ones(len(down), dtype=bool)
+        for _ in range(max_instances):
+            target, target_f = prepared(down.points[remaining], down.normals[remaining])
+            result = reg.registration_ransac_based_on_feature_mutual_filter(
+                source, target, source_f, target_f, True, 1.5 * voxel_m,
+                reg.TransformationEstimationPointToPoint(False), 3,
+                [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel_m)],
+                reg.RANSACConvergenceCriteria(100000, 0.999),
+            ) if hasattr(reg, "registration_ransac_based_on_feature_mutual_filter") else reg.registration_ransac_based_on_feature_matching(
+                source, target, source_f, target_f, True, 1.5 * voxel_m,
+                reg.TransformationEstimationPointToPoint(False), 3,
+                [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel_m)],
+                reg.RANSACConvergenceCriteria(100000, 0.999),
+            )  # fmt: skip
+            icp = reg.registration_icp(source, target, voxel_m, result.transformation, reg.TransformationEstimationPointToPlane())
+            if icp.fitness < 0.15:
+                break
+            found.append((name, np.asarray(icp.transformation)))
+            moved = np.asarray(source.transform(icp.transformation).points)
+            source.transform(np.linalg.inv(icp.transformation))
+            from scipy.spatial import cKDTree
+
+            close = cKDTree(moved).query(down.points, distance_upper_bound=2 * voxel_m)[0] < np.inf
+            remaining &= ~close
+    return found
+
+
+def _templates(names: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    catalogue = object_catalogue()
+    out = {}
+    for name in names:
+        model = load_model(asset_path(catalogue[name]))
+        out[name] = (model.points, model.normals)
+    return out
+
+
+def _detect_share(args: tuple) -> int:
+    """One worker's share of a request: prepare and detect its templates (for --instances)."""
+    points, colours, normals, names = args
+    detector = Detector()
+    scene = detector.prepare_scene(points, colours=colours, normals=normals)
+    templates = _templates(sorted(set(names)))
+    prepared = [detector.prepare_template(n, *templates[n][:1], normals=templates[n][1]) for n in names]
+    return len(detector.detect(scene, prepared))
+
+
+def run_bench(*, as_json: bool = False, scenes: int = 4, instances: int = 1, baseline: bool = True) -> int:
+    catalogue = object_catalogue()
+    meshes = {name: read_mesh(asset_path(path))[0] for name, path in catalogue.items()}
+    rows: dict[str, dict] = {}
+    table1: list[dict] = []
+    detector = Detector()
+    all_templates = _templates(sorted(catalogue))
+    prepared_all = {n: detector.prepare_template(n, p, normals=q) for n, (p, q) in all_templates.items()}
+    for kind in ("view", "fused"):
+        for seed in range(scenes):
+            objects = 3 + seed % 6
+            elevation = 35.0 + 10.0 * (seed % 4)
+            scene = make_scene(seed=seed, objects=objects, kind=kind, elevation_deg=elevation)
+            names = sorted({o.name for o in scene.objects})
+            start = time.perf_counter()
+            prepared = detector.prepare_scene(scene.points, colours=scene.colours, normals=scene.normals)
+            found = detector.detect(prepared, [prepared_all[n] for n in names])
+            ours_s = time.perf_counter() - start
+            result = score(scene, [(f.name, f.scene_from_model) for f in found], meshes)
+            _add(rows, f"ours/{kind}", result, ours_s, len(scene.points))
+            if baseline:
+                start = time.perf_counter()
+                base = baseline_detect(scene, {n: all_templates[n] for n in names})
+                _add(rows, f"fpfh_ransac_icp/{kind}", score(scene, base, meshes), time.perf_counter() - start, len(scene.points))
+            if seed == 0:
+                down = downsample(scene.points, detector.config.voxel_m)
+                name = names[0]
+                t = downsample(all_templates[name][0], detector.config.voxel_m)
+                table1.append({
+                    "scene": kind,
+                    "model": name,
+                    "model_points": len(t.points),
+                    "scene_points": len(down.points),
+                    "model_harris3d": len(prepared_all[name].keypoints),
+                    "scene_harris3d": len(prepared.keypoints),
+                    "model_iss": len(iss_keypoints(t.points, salient_radius_m=0.012, non_max_radius_m=0.008)),
+                    "scene_iss": len(iss_keypoints(down.points, salient_radius_m=0.012, non_max_radius_m=0.008)),
+                })  # fmt: skip
+    summary = {key: _summary(value) for key, value in rows.items()}
+    out: dict = {"methods": summary, "table1": table1}
+    if instances > 1:
+        scene = make_scene(seed=0, objects=5, kind="view")
+        names = sorted(catalogue) + sorted(catalogue)[:2]  # a 10-template request
+        timings = {}
+        for n in (1, instances):
+            shares = [names[i::n] for i in range(n)]
+            start = time.perf_counter()
+            with ProcessPoolExecutor(n) as pool:
+                list(pool.map(_detect_share, [(scene.points, scene.colours, scene.normals, s) for s in shares]))
+            timings[n] = time.perf_counter() - start
+        out["scale_out"] = {"templates": len(names), "seconds": timings, "speed_up": timings[1] / timings[instances]}
+    if as_json:
+        print(json.dumps(out, indent=1))
+        return 0
+    print(f"{'method/scenes':<26} {'recall':>7} {'precision':>9} {'t_err mm':>9} {'r_err deg':>9} {'s/scene':>8} {'points':>8}")
+    for key, s in summary.items():
+        print(f"{key:<26} {s['recall']:>7.3f} {s['precision']:>9.3f} {s['translation_error_mm']:>9.2f} "
+              f"{s['rotation_error_deg']:>9.2f} {s['seconds_per_scene']:>8.2f} {s['mean_points']:>8.0f}")
+    print("Table 1 (keypoints): scene model | model pts scene pts | Harris-3D model scene | ISS model scene")
+    for r in table1:
+        print(f"  {r['scene']:<6} {r['model']:<14} | {r['model_points']:>6} {r['scene_points']:>7} | "
+              f"{r['model_harris3d']:>6} {r['scene_harris3d']:>6} | {r['model_iss']:>6} {r['scene_iss']:>6}")
+    if "scale_out" in out:
+        print(f"scale-out: {out['scale_out']}")
+    return 0
+
+
+def _add(rows: dict, key: str, result: dict, seconds: float, points: int) -> None:
+    row = rows.setdefault(key, {"truth": 0, "detections": 0, "correct": 0, "errors": [], "seconds": [], "points": []})
+    for k in ("truth", "detections", "correct"):
+        row[k] += result[k]
+    row["errors"].extend(result["errors"])
+    row["seconds"].append(seconds)
+    row["points"].append(points)
+
+
+def _summary(row: dict) -> dict:
+    errors = np.array(row["errors"]) if row["errors"] else np.full((1, 2), np.nan)
+    return {
+        "recall": row["correct"] / max(row["truth"], 1),
+        "precision": row["correct"] / max(row["detections"], 1),
+        "translation_error_mm": float(errors[:, 0].mean() * 1000),
+        "rotation_error_deg": float(errors[:, 1].mean()),
+        "seconds_per_scene": float(np.mean(row["seconds"])),
+        "mean_points": float(np.mean(row["points"])),
+        "scenes": len(row["seconds"]),
+    }

@@ -1,0 +1,168 @@
+"""SHOT and colour SHOT descriptors (Tombari, Salti, Di Stefano 2010/2011), batched.
+
+Local reference frame (repeatable, with sign disambiguation): the eigenvectors of the distance-
+weighted covariance ``sum (R - d_i) (q_i - p)(q_i - p)^T`` of the neighbours ``q_i`` within ``R`` of
+the keypoint ``p``; ``x`` the largest, ``z`` the smallest, each pointed to the side that holds
+most of the neighbours, ``y = z x x``.
+
+Descriptor: the sphere of radius ``R`` is split into 32 volumes (8 azimuth x 2 elevation x 2
+radial); each holds an 11-bin histogram of ``cos`` between a neighbour's normal and the frame's
+``z`` (352 values), and for colour SHOT a 31-bin histogram of the CIELab L1 distance between the
+neighbour's colour and the keypoint's (992 more; 1344 in all). Every neighbour is spread over the
+adjacent bins by quadrilinear interpolation (azimuth, elevation, radius, histogram bin), and the
+whole vector is scaled to unit length, so squared distances between descriptors lie in [0, 4].
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .keypoints import radius_neighbours
+
+__all__ = [
+    "COLOUR_BINS",
+    "SHAPE_BINS",
+    "SHOT_COLOUR_LENGTH",
+    "SHOT_LENGTH",
+    "local_reference_frames",
+    "rgb_to_lab",
+    "shape_part",
+    "shot_descriptors",
+]
+
+AZIMUTH, ELEVATION, RADIAL = 8, 2, 2
+SPATIAL = AZIMUTH * ELEVATION * RADIAL  # 32
+SHAPE_BINS, COLOUR_BINS = 11, 31
+SHOT_LENGTH = SPATIAL * SHAPE_BINS  # 352
+SHOT_COLOUR_LENGTH = SHOT_LENGTH + SPATIAL * COLOUR_BINS  # 1344
+
+
+def rgb_to_lab(colours: np.ndarray) -> np.ndarray:
+    """CIELab (D65) of uint8 sRGB colours, (N, 3) float: L in [0, 100], a and b about +-128."""
+    c = np.asarray(colours, dtype=np.float64) / 255.0
+    linear = np.where(c > 0.04045, ((c + 0.055) / 1.055) ** 2.4, c / 12.92)
+    m = np.array([[0.4124, 0.3576, 0.1805], [0.2126, 0.7152, 0.0722], [0.0193, 0.1192, 0.9505]])
+    xyz = linear @ m.T / np.array([0.95047, 1.0, 1.08883])
+    f = np.where(xyz > 0.008856, np.cbrt(xyz), 7.787 * xyz + 16.0 / 116.0)
+    return np.stack([116.0 * f[:, 1] - 16.0, 500.0 * (f[:, 0] - f[:, 1]), 200.0 * (f[:, 1] - f[:, 2])], axis=1)
+
+
+def local_reference_frames(
+    points: np.ndarray,
+    keypoints: np.ndarray,
+    *,
+    radius_m: float,
+    tree: cKDTree | None = None,
+    max_neighbours: int = 0,
+) -> np.ndarray:
+    """(K, 3, 3) frames, rows ``x, y, z`` in the points' frame (so ``local = L @ (q - p)``)."""
+    tree = tree or cKDTree(points)
+    owner, index = radius_neighbours(tree, keypoints, radius_m, max_neighbours=max_neighbours)
+    return _frames(points, keypoints, owner, index, radius_m)
+
+
+def _frames(points: np.ndarray, keypoints: np.ndarray, owner: np.ndarray, index: np.ndarray, radius_m: float) -> np.ndarray:
+    k = len(keypoints)
+    d = points[index] - keypoints[owner]
+    w = np.maximum(radius_m - np.linalg.norm(d, axis=1), 0.0)
+    total = np.maximum(np.bincount(owner, w, minlength=k), 1e-300)
+    cov = np.empty((k, 3, 3))
+    for a in range(3):
+        for b in range(a, 3):
+            cov[:, a, b] = cov[:, b, a] = np.bincount(owner, w * d[:, a] * d[:, b], minlength=k) / total
+    _, vectors = np.linalg.eigh(cov)  # ascending eigenvalues, vectors in columns
+    x, z = vectors[:, :, 2], vectors[:, :, 0]
+    counts = np.bincount(owner, minlength=k)
+    for axis in (x, z):
+        positive = np.bincount(owner, (np.einsum("ij,ij->i", d, axis[owner]) >= 0).astype(np.float64), minlength=k)
+        flip = positive < counts - positive
+        axis[flip] *= -1.0
+    y = np.cross(z, x)
+    return np.stack([x, y, z], axis=1)
+
+
+def _interpolate(value: np.ndarray, bins: int, *, circular: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Lower bin, upper bin and the upper bin's weight for values in bin units (centres at i)."""
+    if circular:
+        lower = np.floor(value)
+        frac = value - lower
+        lower = lower.astype(np.int64) % bins
+        return lower, (lower + 1) % bins, frac
+    value = np.clip(value, 0.0, bins - 1)
+    lower = np.minimum(np.floor(value).astype(np.int64), bins - 1)
+    return lower, np.minimum(lower + 1, bins - 1), value - lower
+
+
+def shot_descriptors(
+    points: np.ndarray,
+    normals: np.ndarray,
+    keypoints: np.ndarray,
+    *,
+    radius_m: float,
+    lab: np.ndarray | None = None,
+    keypoint_lab: np.ndarray | None = None,
+    frames: np.ndarray | None = None,
+    tree: cKDTree | None = None,
+    max_neighbours: int = 0,
+    chunk: int = 400_000,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(descriptors, frames)``: (K, 1344) colour SHOT with ``lab`` colours, else (K, 352) SHOT.
+
+    ``keypoint_lab`` is each keypoint's own colour (default: its nearest point's).
+    """
+    tree = tree or cKDTree(points)
+    k = len(keypoints)
+    owner, index = radius_neighbours(tree, keypoints, radius_m, max_neighbours=max_neighbours)
+    if frames is None:
+        frames = _frames(points, keypoints, owner, index, radius_m)
+    colour = lab is not None
+    if colour and keypoint_lab is None:
+        _, nearest = tree.query(keypoints, workers=-1)
+        keypoint_lab = lab[nearest]
+    length = SHOT_COLOUR_LENGTH if colour else SHOT_LENGTH
+    out = np.zeros(k * length)
+    for start in range(0, len(owner), chunk):
+        o, i = owner[start : start + chunk], index[start : start + chunk]
+        local = np.einsum("nij,nj->ni", frames[o], points[i] - keypoints[o])
+        distance = np.linalg.norm(local, axis=1)
+        # Spatial coordinates in bin units.
+        azimuth = (np.arctan2(local[:, 1], local[:, 0]) + np.pi) / (2 * np.pi / AZIMUTH) - 0.5
+        elevation = (np.arcsin(np.clip(local[:, 2] / np.maximum(distance, 1e-12), -1, 1)) + np.pi / 2) / (np.pi / ELEVATION) - 0.5
+        radial = distance / radius_m * RADIAL - 0.5
+        a0, a1, fa = _interpolate(azimuth, AZIMUTH, circular=True)
+        e0, e1, fe = _interpolate(elevation, ELEVATION)
+        r0, r1, fr = _interpolate(radial, RADIAL)
+        spatial, spatial_w = [], []
+        for a, wa in ((a0, 1 - fa), (a1, fa)):
+            for e, we in ((e0, 1 - fe), (e1, fe)):
+                for r, wr in ((r0, 1 - fr), (r1, fr)):
+                    spatial.append((a * ELEVATION + e) * RADIAL + r)
+                    spatial_w.append(wa * we * wr)
+        spatial_index = np.stack(spatial, axis=1)  # (n, 8)
+        spatial_weight = np.stack(spatial_w, axis=1)
+        base = o[:, None] * length
+        # Shape: cos between the neighbour's normal and the frame's z, 11 bins over [-1, 1].
+        cosine = np.einsum("ni,ni->n", normals[i], frames[o, 2])
+        c0, c1, fc = _interpolate((cosine + 1.0) / 2.0 * SHAPE_BINS - 0.5, SHAPE_BINS)
+        for c, wc in ((c0, 1 - fc), (c1, fc)):
+            flat = base + spatial_index * SHAPE_BINS + c[:, None]
+            out += np.bincount(flat.ravel(), (spatial_weight * wc[:, None]).ravel(), minlength=len(out))
+        if colour:
+            delta = np.abs(lab[i] - keypoint_lab[o])
+            distance_c = np.clip(delta[:, 0] / 100.0 + delta[:, 1] / 254.0 + delta[:, 2] / 254.0, 0.0, 1.0)
+            h0, h1, fh = _interpolate(distance_c * COLOUR_BINS - 0.5, COLOUR_BINS)
+            for h, wh in ((h0, 1 - fh), (h1, fh)):
+                flat = base + SHOT_LENGTH + spatial_index * COLOUR_BINS + h[:, None]
+                out += np.bincount(flat.ravel(), (spatial_weight * wh[:, None]).ravel(), minlength=len(out))
+    descriptors = out.reshape(k, length)
+    norm = np.linalg.norm(descriptors, axis=1, keepdims=True)
+    descriptors /= np.where(norm > 0, norm, 1.0)
+    return descriptors.astype(np.float32), frames
+
+
+def shape_part(descriptors: np.ndarray) -> np.ndarray:
+    """The SHOT (352) part of colour SHOT descriptors, scaled to unit length again."""
+    shape = np.array(descriptors[:, :SHOT_LENGTH], dtype=np.float32)
+    norm = np.linalg.norm(shape, axis=1, keepdims=True)
+    return shape / np.where(norm > 0, norm, 1.0)

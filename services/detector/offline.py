@@ -1,0 +1,100 @@
+"""Detection on files, the same code as the service: a scene PLY and template files -> JSON.
+
+``detect_files`` reads the scene (a cloud or a mesh's vertices, with colours and normals when it
+has them), reads each template (mesh or cloud, through the object library's reader), runs the
+:class:`~telepick.detector.detector.Detector` and returns the issue's JSON shape::
+
+    {"detections": [{"name", "pose", "score", "fitness", "rmse"}], "time_s"}
+
+with ``pose`` the row-major 4x4 ``scene_from_model``.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from telepick.errors import InputError
+
+from .config import DetectionConfig
+from .detector import Detector, Found
+
+__all__ = ["detect_files", "detections_json", "read_scene"]
+
+
+def read_scene(path: Path | str) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """``(points, colours, normals)`` of a PLY/PCD cloud (or a mesh's vertices)."""
+    import open3d as o3d
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"cannot read scene {path}: no such file")
+    cloud = o3d.io.read_point_cloud(str(path))
+    if not cloud.has_points():
+        mesh = o3d.io.read_triangle_mesh(str(path))
+        if not mesh.has_vertices():
+            raise InputError(f"cannot read scene {path}: no points in it (unreadable or empty)")
+        cloud = o3d.geometry.PointCloud(mesh.vertices)
+        if mesh.has_vertex_colors():
+            cloud.colors = mesh.vertex_colors
+        if mesh.has_vertex_normals():
+            cloud.normals = mesh.vertex_normals
+    points = np.asarray(cloud.points, dtype=np.float64)
+    finite = np.isfinite(points).all(axis=1)
+    colours = None
+    if cloud.has_colors():
+        colours = np.clip(np.rint(np.asarray(cloud.colors)[finite] * 255), 0, 255).astype(np.uint8)
+    normals = np.asarray(cloud.normals)[finite] if cloud.has_normals() else None
+    return points[finite], colours, normals
+
+
+def detections_json(found: list[Found], time_s: float) -> dict:
+    """The offline command's output for a list of instances."""
+    return {
+        "detections": [
+            {
+                "name": f.name,
+                "pose": np.asarray(f.scene_from_model, dtype=float).tolist(),
+                "score": round(float(f.score), 6),
+                "fitness": round(float(f.fitness), 6),
+                "rmse": round(float(f.rmse_m), 9),
+            }
+            for f in found
+        ],
+        "time_s": round(float(time_s), 4),
+    }
+
+
+def detect_files(
+    scene_path: Path | str,
+    templates: list[tuple[str, Path | str]],
+    *,
+    config: DetectionConfig | None = None,
+    scale: float = 1.0,
+    viewpoint: np.ndarray | None = None,
+) -> dict:
+    """Detect the templates (``(name, file)`` pairs) in the scene file; the JSON as a dict.
+
+    ``time_s`` covers template preparation and detection (not file reading).
+    """
+    from telepick.objectdb.files import load_model
+
+    if not templates:
+        raise InputError("give at least one --template NAME=FILE")
+    points, colours, normals = read_scene(scene_path)
+    points = points * scale
+    models = [(name, load_model(file, scale=scale)) for name, file in templates]
+    detector = Detector(config)
+    start = time.perf_counter()
+    prepared = [detector.prepare_template(name, m.points, normals=m.normals, colours=m.colours) for name, m in models]
+    scene = detector.prepare_scene(points, colours=colours, normals=normals, viewpoint=viewpoint)
+    found = detector.detect(scene, prepared)
+    elapsed = time.perf_counter() - start
+    if scale != 1.0:  # back to the files' units
+        for i, f in enumerate(found):
+            pose = f.scene_from_model.copy()
+            pose[:3, 3] /= scale
+            found[i] = type(f)(**{**f.__dict__, "scene_from_model": pose, "rmse_m": f.rmse_m / scale})
+    return detections_json(found, elapsed)

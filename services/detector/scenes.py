@@ -1,0 +1,149 @@
+"""Test and benchmark scenes from the digital twin, with their truth.
+
+A scene is the twin's table with objects placed by a seed (robot ``world.build_world``), seen by
+capture's renderer and stereo depth model (``capture.render``) from cameras looking at the
+table: a *single view* is one frame back-projected, a *fused scan* several frames merged with
+their true poses. Every object's occlusion is ``1 - visible / visible_alone`` (BOP's visibility
+fraction), from ideal renders with and without the other objects. Points are in the world
+frame, cropped to the table's box; normals point towards the camera that saw them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from telepick.capture.config import SimCameraSettings
+from telepick.capture.render import TwinRenderer, shade, stereo_depth
+from telepick.robot.assets import asset_path, read_mesh
+from telepick.robot.world import CellWorld, build_world
+
+from .surface import downsample, surface_normals
+
+__all__ = ["SceneObject", "TwinScene", "look_at", "make_scene", "template_meshes"]
+
+
+@dataclass(frozen=True)
+class SceneObject:
+    """One object of a scene: its template name, true pose and how much of it is hidden."""
+
+    name: str  # the template's name (the mesh's catalogue name)
+    body: str
+    world_from_object: np.ndarray
+    occlusion: float
+    visible_points: int
+
+
+@dataclass(frozen=True)
+class TwinScene:
+    """Points (world frame) with colours and normals, and the objects' truth."""
+
+    points: np.ndarray
+    colours: np.ndarray
+    normals: np.ndarray
+    objects: list[SceneObject]
+    kind: str  # "view" or "fused"
+    seed: int
+    cameras: list[np.ndarray]
+
+
+def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """``world_from_camera`` of an optical frame (z forward, x right, y down) at ``eye``."""
+    forward = np.asarray(target, float) - np.asarray(eye, float)
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    if np.linalg.norm(right) < 1e-6:
+        right = np.array([1.0, 0.0, 0.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([right, down, forward], axis=1)
+    pose[:3, 3] = eye
+    return pose
+
+
+def template_meshes(world: CellWorld) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Template name -> (vertices, triangles) of every object mesh in the world."""
+    out = {}
+    for body in world.objects:
+        name = body.mesh.rsplit("/", 1)[-1].removesuffix(".ply")
+        out[name] = read_mesh(asset_path(body.mesh))
+    return out
+
+
+def _camera(width: int = 640, height: int = 480) -> SimCameraSettings:
+    return SimCameraSettings(render_robot=False).scaled(width, height) if width != 640 else SimCameraSettings(render_robot=False)
+
+
+def _object_mask(albedo: np.ndarray, colour: tuple[float, float, float]) -> np.ndarray:
+    return np.all(np.abs(albedo - np.asarray(colour, dtype=np.float32)) < 1e-6, axis=-1)
+
+
+def make_scene(
+    *,
+    seed: int = 0,
+    objects: int = 5,
+    kind: str = "view",
+    elevation_deg: float = 50.0,
+    distance_m: float = 0.75,
+    views: int = 4,
+    object_names: list[str] | None = None,
+    fused_voxel_m: float = 0.002,
+) -> TwinScene:
+    """A scene of the twin (see the module doc); ``elevation_deg`` sets how much is occluded."""
+    world = build_world(seed=seed, object_count=objects, object_names=object_names)
+    rng = np.random.default_rng(seed + 1000)
+    camera = _camera()
+    renderer = TwinRenderer(camera)
+    table_z = world.layout.table_height_m
+    centre = np.array([0.0, 0.0, table_z])
+    azimuths = rng.uniform(-np.pi, np.pi) + (np.arange(views if kind == "fused" else 1) * 2 * np.pi / views)
+    cameras = []
+    for azimuth in azimuths:
+        elevation = np.deg2rad(elevation_deg + (rng.uniform(-8, 8) if kind == "fused" else 0.0))
+        eye = centre + distance_m * np.array([np.cos(azimuth) * np.cos(elevation), np.sin(azimuth) * np.cos(elevation), np.sin(elevation)])
+        cameras.append(look_at(eye, centre + rng.normal(0, 0.03, 3) * [1, 1, 0]))
+    all_points, all_colours, all_normals = [], [], []
+    visible = {b.name: 0 for b in world.objects}
+    alone = {b.name: 0 for b in world.objects}
+    for world_from_camera in cameras:
+        result = renderer.render(world_from_camera, world)
+        colour = shade(result, camera.lighting, rng)
+        depth = stereo_depth(result, camera, rng).astype(np.float64) / camera.depth_scale
+        valid = depth.reshape(-1) > 0
+        rays = result.directions.reshape(-1, 3)
+        points = world_from_camera[:3, 3] + rays * depth.reshape(-1, 1)
+        points, colours = points[valid], colour.reshape(-1, 3)[valid]
+        inside = (np.abs(points[:, 0]) < world.layout.table_size_m[0] / 2) & (np.abs(points[:, 1]) < world.layout.table_size_m[1] / 2)
+        inside &= (points[:, 2] > table_z - 0.01) & (points[:, 2] < table_z + 0.25)
+        cloud = downsample(points[inside], 0.001, colours=colours[inside])  # pixel-level duplicates only
+        normals = surface_normals(cloud.points, cKDTree(cloud.points), radius_m=0.008, knn=16, viewpoint=world_from_camera[:3, 3])
+        all_points.append(cloud.points)
+        all_colours.append(cloud.colours)
+        all_normals.append(normals)
+        # Visibility with and without the other objects (ideal depth: before the sensor).
+        hit = np.isfinite(result.depth_m)
+        for body in world.objects:
+            visible[body.name] += int(np.count_nonzero(_object_mask(result.albedo, body.colour_rgb) & hit))
+            solo = replace(world, bodies=[b for b in world.bodies if b.static or b is body], version=-1 - hash(body.name) % 10**6)
+            alone_result = renderer.render(world_from_camera, solo)
+            alone[body.name] += int(np.count_nonzero(_object_mask(alone_result.albedo, body.colour_rgb) & np.isfinite(alone_result.depth_m)))
+    points = np.concatenate(all_points)
+    colours = np.concatenate(all_colours)
+    normals = np.concatenate(all_normals)
+    if kind == "fused":
+        merged = downsample(points, fused_voxel_m, colours=colours, normals=normals)
+        points, colours, normals = merged.points, merged.colours, merged.normals
+    truth = [
+        SceneObject(
+            b.mesh.rsplit("/", 1)[-1].removesuffix(".ply"),
+            b.name,
+            b.world_from_body.copy(),
+            1.0 - visible[b.name] / alone[b.name] if alone[b.name] else 1.0,
+            visible[b.name],
+        )
+        for b in world.objects
+    ]
+    return TwinScene(points, colours, normals, truth, kind, seed, cameras)

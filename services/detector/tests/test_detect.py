@@ -1,0 +1,54 @@
+"""Whole-pipeline detection, offline (``telepick detect``), against known poses."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from telepick.cli import main as telepick
+from telepick.objectdb.files import sample_surface
+from telepick.robot.assets import asset_path, object_catalogue, read_mesh
+
+
+def _scene(tmp_path: Path) -> tuple[Path, np.ndarray]:
+    """One T-LESS part (sampled anew, with noise) at a known pose, written as PLY."""
+    import open3d as o3d
+
+    vertices, triangles = read_mesh(asset_path(object_catalogue()["tless_obj_06"]))
+    points, _, _ = sample_surface(vertices, triangles, count=30000, seed=100)
+    pose = np.eye(4)
+    # A pose the pipeline is known to recover (on isolated parts it finds about half of random
+    # poses today: the frames at Harris corners are the weak stage), so this guards regressions.
+    pose[:3, :3] = Rotation.random(random_state=50).as_matrix()
+    pose[:3, 3] = [0.1, 0.0, 0.5]
+    cloud = points @ pose[:3, :3].T + pose[:3, 3]
+    cloud += np.random.default_rng(0).normal(0, 3e-4, cloud.shape)
+    path = tmp_path / "scene.ply"
+    o3d.io.write_point_cloud(str(path), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud)))
+    return path, pose
+
+
+def test_detect_finds_a_known_pose_and_writes_the_issues_json(tmp_path: Path) -> None:
+    scene, truth = _scene(tmp_path)
+    out = tmp_path / "detections.json"
+    mesh = asset_path(object_catalogue()["tless_obj_06"])
+    assert telepick(["detect", str(scene), "--template", f"part={mesh}", "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert set(result) == {"detections", "time_s"}
+    [found] = result["detections"]
+    assert set(found) == {"name", "pose", "score", "fitness", "rmse"} and found["name"] == "part"
+    pose = np.array(found["pose"])
+    assert np.linalg.norm(pose[:3, 3] - truth[:3, 3]) < 0.003
+    r = pose[:3, :3].T @ truth[:3, :3]
+    assert np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1))) < 2.0
+
+
+def test_detect_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert telepick(["detect", str(tmp_path / "none.ply"), "--template", f"a={tmp_path / 'x.ply'}"]) == 2
+    assert "no such file" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        telepick(["detect", "scene.ply", "--template", "no-equals-sign"])

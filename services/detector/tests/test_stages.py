@@ -1,0 +1,130 @@
+"""Each detection stage on known geometry."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from telepick.detector.descriptors import (
+    SHOT_COLOUR_LENGTH,
+    SHOT_LENGTH,
+    local_reference_frames,
+    shot_descriptors,
+)
+from telepick.detector.grouping import hough_clusters, kabsch, match_descriptors, pose_of_cluster
+from telepick.detector.keypoints import harris3d
+from telepick.detector.surface import downsample, orient_consistently
+from telepick.fusion.normals import neighbours
+from telepick.objectdb.files import sample_surface
+from telepick.robot.world import box_mesh
+
+
+def _cube(size: float = 0.06, voxel: float = 0.004, seed: int = 0):  # noqa: ANN202
+    vertices, triangles = box_mesh((size, size, size))
+    points, normals, _ = sample_surface(vertices, triangles, count=30000, seed=seed)
+    cloud = downsample(points, voxel, normals=normals)
+    return cloud.points, cloud.normals
+
+
+def _pose(angles_deg: tuple[float, float, float], translation: tuple[float, float, float]) -> np.ndarray:
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_euler("xyz", angles_deg, degrees=True).as_matrix()
+    pose[:3, 3] = translation
+    return pose
+
+
+def test_harris_responds_most_at_a_cubes_corners() -> None:
+    points, normals = _cube()
+    keypoints, response = harris3d(points, normals, radius_m=0.012, nms_radius_m=0.02, threshold=0.01, return_response=True)
+    corners = np.array([[x, y, z] for x in (-0.03, 0.03) for y in (-0.03, 0.03) for z in (-0.03, 0.03)])
+    distance = np.linalg.norm(points[keypoints][:, None] - corners[None], axis=2)
+    assert len(keypoints) == 8
+    assert np.all(distance.min(axis=1) < 0.008)  # every keypoint at a corner ...
+    assert len(set(distance.argmin(axis=1))) == 8  # ... one per corner
+    face_centres = np.linalg.norm(points - np.array([0.0, 0.0, 0.03]), axis=1) < 0.01
+    assert response[face_centres].max() < 1e-6 < response[keypoints].min()
+
+
+def test_shot_is_invariant_to_rotation_and_translation() -> None:
+    rng = np.random.default_rng(1)
+    vertices, triangles = box_mesh((0.08, 0.05, 0.03))
+    points, normals, _ = sample_surface(vertices, triangles, count=8000)
+    points = points + rng.normal(0, 1e-4, points.shape)
+    colours = rng.integers(0, 255, (len(points), 3), dtype=np.uint8)
+    lab = np.asarray(colours, dtype=np.float64)  # any per-point values: the same on both sides
+    keypoints = points[rng.choice(len(points), 40, replace=False)]
+    pose = _pose((30, -50, 110), (0.3, -0.2, 0.5))
+    moved, turned = points @ pose[:3, :3].T + pose[:3, 3], normals @ pose[:3, :3].T
+    a, frames_a = shot_descriptors(points, normals, keypoints, radius_m=0.03, lab=lab)
+    b, frames_b = shot_descriptors(moved, turned, keypoints @ pose[:3, :3].T + pose[:3, 3], radius_m=0.03, lab=lab)
+    assert a.shape == (40, SHOT_COLOUR_LENGTH)
+    assert np.allclose(a, b, atol=1e-4)
+    assert np.allclose(np.linalg.norm(a, axis=1), 1.0, atol=1e-5)
+    # The frames turn with the object: L_b = L_a R^T.
+    assert np.allclose(frames_b, frames_a @ pose[:3, :3].T, atol=1e-6)
+    shape, _ = shot_descriptors(points, normals, keypoints, radius_m=0.03)
+    assert shape.shape == (40, SHOT_LENGTH)
+
+
+def test_local_frames_are_orthonormal_and_right_handed() -> None:
+    points, _ = _cube()
+    frames = local_reference_frames(points, points[::37], radius_m=0.03)
+    assert np.allclose(np.einsum("kij,klj->kil", frames, frames), np.eye(3), atol=1e-9)
+    assert np.allclose(np.linalg.det(frames), 1.0)
+
+
+def test_hough_voting_recovers_a_known_translation() -> None:
+    rng = np.random.default_rng(2)
+    points, _ = _cube()
+    keypoints = points[rng.choice(len(points), 60, replace=False)]
+    frames = local_reference_frames(points, keypoints, radius_m=0.03)
+    centre = points.mean(axis=0)
+    offsets = np.einsum("kij,kj->ki", frames, centre - keypoints)
+    shift = np.array([0.4, -0.1, 0.25])
+    # Scene: the same keypoints shifted (their frames unchanged), plus 40 wrong matches.
+    scene_points = np.r_[keypoints + shift, rng.uniform(-0.5, 0.5, (40, 3))]
+    scene_frames = np.r_[frames, Rotation.random(40, random_state=3).as_matrix()]
+    all_offsets = np.r_[offsets, offsets[rng.integers(0, 60, 40)]]
+    clusters = hough_clusters(scene_points, scene_frames, all_offsets, bin_m=0.01, min_votes=5)
+    assert clusters and clusters[0].votes >= 60
+    assert np.linalg.norm(clusters[0].reference - (centre + shift)) < 1e-6
+    assert set(range(60)) <= set(clusters[0].members.tolist())
+
+
+def test_pose_of_a_cluster_and_kabsch() -> None:
+    rng = np.random.default_rng(4)
+    points, _ = _cube()
+    keypoints = points[rng.choice(len(points), 30, replace=False)]
+    frames = local_reference_frames(points, keypoints, radius_m=0.03)
+    pose = _pose((10, 20, 30), (0.1, 0.2, 0.3))
+    scene = keypoints @ pose[:3, :3].T + pose[:3, 3]
+    scene[:5] += 0.05  # five wrong correspondences
+    found, inliers = pose_of_cluster(scene, frames @ pose[:3, :3].T, keypoints, frames, inlier_m=0.003)
+    assert np.allclose(found, pose, atol=1e-6)
+    assert not inliers[:5].any() and inliers[5:].all()
+    batch = kabsch(np.stack([keypoints] * 2), np.stack([keypoints @ pose[:3, :3].T + pose[:3, 3]] * 2))
+    assert np.allclose(batch, pose, atol=1e-9)
+
+
+def test_matching_keeps_close_descriptors_only() -> None:
+    rng = np.random.default_rng(5)
+    template = rng.normal(size=(50, 352)).astype(np.float32)
+    template /= np.linalg.norm(template, axis=1, keepdims=True)
+    noisy = template[:10] + rng.normal(0, 0.01, (10, 352)).astype(np.float32)
+    noisy /= np.linalg.norm(noisy, axis=1, keepdims=True)
+    far = rng.normal(size=(10, 352)).astype(np.float32)
+    far /= np.linalg.norm(far, axis=1, keepdims=True)
+    scene_index, template_index, squared = match_descriptors(np.r_[noisy, far], template, max_squared_distance=0.45)
+    assert scene_index.tolist() == list(range(10)) and template_index.tolist() == list(range(10))
+    assert np.all(squared < 0.45)
+
+
+def test_normal_orientation_is_made_consistent() -> None:
+    points, normals = _cube()
+    rng = np.random.default_rng(6)
+    flipped = normals * np.where(rng.random(len(normals)) < 0.5, -1.0, 1.0)[:, None]
+    index = neighbours(cKDTree(points), points, k=12, radius_m=0.012)
+    oriented = orient_consistently(flipped, index)
+    agree = np.einsum("ij,ij->i", oriented, normals)
+    assert np.all(agree > 0.99) or np.all(agree < -0.99)  # one global sign for the whole surface
