@@ -11,11 +11,12 @@ import argparse
 import importlib
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 
 from .cli_support import add_bus_arguments, bus_settings_from_args
-from .errors import TelepickError
+from .errors import ConfigError, TelepickError
 from .runtime import SERVICES
 
 __all__ = ["build_parser", "main"]
@@ -24,17 +25,78 @@ log = logging.getLogger("telepick.cli")
 
 
 # -- bus commands --------------------------------------------------------------------------------
+def _certs_dir(args: argparse.Namespace) -> Path | None:
+    """``--certs`` (or the default directory) when ``--secure``; None for the open bus."""
+    if not args.secure:
+        if args.certs is not None:
+            raise ConfigError("--certs needs --secure")
+        return None
+    from .certs import default_certs_dir
+
+    return args.certs or default_certs_dir()
+
+
 def _cmd_router(args: argparse.Namespace) -> int:
     from .router import run_router
 
-    run_router(args.listen, connect=args.connect or [])
+    run_router(args.listen, connect=args.connect or [], certs=_certs_dir(args))
     return 0
 
 
 def _cmd_up(args: argparse.Namespace) -> int:
     from .up import run_up
 
-    return run_up(listen=args.listen, services=args.services, restart=not args.no_restart)
+    certs = _certs_dir(args)
+    if certs is not None:
+        from .certs import ensure_dev_certs
+
+        if ensure_dev_certs(certs):
+            log.warning("made development certificates in %s (not for the real cell)", certs)
+    return run_up(listen=args.listen, services=args.services, restart=not args.no_restart, certs=certs)
+
+
+def _cmd_certs(args: argparse.Namespace) -> int:
+    from .certs import write_certs
+
+    written = write_certs(
+        args.dir, router_hosts=args.host or [], overwrite=args.force, group_readable=args.group_readable
+    )
+    for path in written:
+        print(path)
+    log.info("development CA and certificates in %s: keep ca.key off the cell's machines", args.dir)
+    return 0
+
+
+def _cmd_health(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from . import keys
+    from .bus import ZenohBus
+
+    name = args.service or os.environ.get("TELEPICK_SERVICE", "").strip()
+    if not name:
+        raise ConfigError("which service? give SERVICE or set TELEPICK_SERVICE")
+    settings = bus_settings_from_args(args)
+    if not args.cell:  # the cell the service itself runs on, from its own settings' variable
+        cell = os.environ.get(f"TELEPICK_{name.upper()}_BUS__CELL", "").strip()
+        settings = settings.model_copy(update={"cell": cell or settings.cell})
+    bus = ZenohBus.open(settings)
+    try:
+        alive = asyncio.run(bus.alive(keys.health(settings.cell, name), timeout_s=args.timeout))
+    finally:
+        bus.session.close()
+    if not alive:
+        print(f"{name}: no liveliness token on {keys.health(settings.cell, name)}", file=sys.stderr)
+        return 1
+    if not args.quiet:
+        print(f"{name}: alive ({', '.join(alive)})")
+    return 0
+
+
+def _cmd_deploy(args: argparse.Namespace) -> int:
+    from .deploy_docker import run_deploy
+
+    return run_deploy(args)
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -143,22 +205,84 @@ def _service_cli(name: str) -> object | None:
         raise
 
 
+def _add_secure_arguments(parser: argparse.ArgumentParser, *, make: bool = False) -> None:
+    group = parser.add_argument_group("closed bus")
+    group.add_argument(
+        "--secure", action="store_true",
+        help="TLS only, client certificates required, access control by certificate name",
+    )
+    group.add_argument(
+        "--certs", type=Path, metavar="DIR",
+        help="from telepick certs (default: $TELEPICK_CERTS or ~/.local/share/telepick/certs"
+        + (", made if missing)" if make else ")"),
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="telepick", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="telepick",
+        description="3D modelling, texture-less object detection and click-to-pick teleoperation for remote robot cells.",
+    )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     parser.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("router", help="run a Zenoh router (zenoh-python, router mode)")
-    p.add_argument("--listen", action="append", metavar="ENDPOINT", help="default tcp/127.0.0.1:7447; repeatable")
+    p.add_argument(
+        "--listen", action="append", metavar="ENDPOINT",
+        help="default tcp/127.0.0.1:7447 (tls/127.0.0.1:7447 with --secure); repeatable",
+    )
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="another router to connect to")
+    _add_secure_arguments(p)
     p.set_defaults(func=_cmd_router)
 
     p = sub.add_parser("up", help="the embedded default: a router and every service, each in its own process")
-    p.add_argument("--listen", default="tcp/127.0.0.1:7447", metavar="ENDPOINT", help="the router's endpoint")
+    p.add_argument(
+        "--listen", metavar="ENDPOINT",
+        help="the router's endpoint (default tcp/127.0.0.1:7447, tls/127.0.0.1:7447 with --secure)",
+    )
     p.add_argument("--services", nargs="+", choices=SERVICES, help="only these services (default: all built)")
     p.add_argument("--no-restart", action="store_true", help="do not restart a service that dies")
+    _add_secure_arguments(p, make=True)
     p.set_defaults(func=_cmd_up)
+
+    p = sub.add_parser("certs", help="make a development CA and a certificate per service (closed bus)")
+    p.add_argument("dir", type=Path, metavar="DIR", help="where ca.pem, <name>.pem and <name>.key go")
+    p.add_argument(
+        "--host", action="append", metavar="NAME",
+        help="another host name or address the router is reached by (two hosts); repeatable",
+    )
+    p.add_argument("--force", action="store_true", help="replace an existing CA")
+    p.add_argument(
+        "--group-readable", action="store_true",
+        help="keys 0640 instead of 0600, for containers that read them through their group (ca.key stays 0600)",
+    )
+    p.set_defaults(func=_cmd_certs)
+
+    p = sub.add_parser("health", help="exit 0 when a service's liveliness token is on the bus (health checks)")
+    p.add_argument("service", nargs="?", help="default: $TELEPICK_SERVICE")
+    p.add_argument("--timeout", type=float, default=2.0, metavar="S", help="how long to wait for the answer")
+    add_bus_arguments(p)
+    p.set_defaults(func=_cmd_health)
+
+    p = sub.add_parser("deploy", help="run the containers of deploy/compose.yml through the Docker engine")
+    deploy_sub = p.add_subparsers(dest="deploy_command", required=True, metavar="COMMAND")
+    for name, text in (
+        ("up", "build or pull the images, start the router and the services, wait for health"),
+        ("down", "stop and remove the containers (volumes stay unless --volumes)"),
+        ("status", "the containers and their health"),
+    ):
+        q = deploy_sub.add_parser(name, help=text)
+        q.add_argument("--profile", default=None, metavar="P", help="sim (default), ursim or real")
+        q.add_argument("--file", type=Path, metavar="COMPOSE.yml", help="default: deploy/compose.yml")
+        q.add_argument("--project", default="telepick", help="the compose project name (default telepick)")
+        if name == "up":
+            q.add_argument("--certs", type=Path, metavar="DIR", help="certificates (default: $TELEPICK_CERTS or the user's)")
+            q.add_argument("--no-build", action="store_true", help="use the images as they are")
+            q.add_argument("--timeout", type=float, default=300.0, metavar="S", help="how long to wait for health")
+        if name == "down":
+            q.add_argument("--volumes", action="store_true", help="also remove the named volumes")
+        q.set_defaults(func=_cmd_deploy)
 
     p = sub.add_parser("run", help="run one service")
     p.add_argument("service", choices=SERVICES)

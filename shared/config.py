@@ -24,7 +24,9 @@ __all__ = [
     "DEFAULT_ENDPOINT",
     "BusSettings",
     "ServiceSettings",
+    "TlsSettings",
     "default_connect",
+    "default_tls",
     "load_settings",
     "zenoh_config",
 ]
@@ -40,6 +42,30 @@ def default_connect() -> list[str]:
     return [e.strip() for e in value.split(",") if e.strip()] or [DEFAULT_ENDPOINT]
 
 
+class TlsSettings(BaseModel):
+    """A client's certificate for the closed bus (mutual TLS, see :mod:`telepick.secure`)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    ca: Path = Field(description="The bus CA's certificate (PEM)")
+    certificate: Path = Field(description="This process's certificate (PEM); its CN is who it is")
+    private_key: Path = Field(description="This process's private key (PEM)")
+
+
+def default_tls() -> TlsSettings | None:
+    """From ``TELEPICK_TLS_CA``, ``TELEPICK_TLS_CERT`` and ``TELEPICK_TLS_KEY`` when all are set.
+
+    Like ``TELEPICK_CONNECT``, one set of variables for whatever process runs in a container
+    (the service, its health check, a replay), whatever its settings' prefix.
+    """
+    values = [os.environ.get(f"TELEPICK_TLS_{n}", "").strip() for n in ("CA", "CERT", "KEY")]
+    if not any(values):
+        return None
+    if not all(values):
+        raise ConfigError("set all of TELEPICK_TLS_CA, TELEPICK_TLS_CERT and TELEPICK_TLS_KEY, or none")
+    return TlsSettings(ca=Path(values[0]), certificate=Path(values[1]), private_key=Path(values[2]))
+
+
 class BusSettings(BaseModel):
     """How a process joins the Zenoh network."""
 
@@ -52,7 +78,14 @@ class BusSettings(BaseModel):
         default=None, description="A Zenoh JSON5 config file (else ZENOH_CONFIG, if set)"
     )
     multicast_scouting: bool = Field(default=False, description="Off: peers are found by endpoint")
+    connect_timeout_s: float = Field(
+        default=10.0, ge=0, description="How long a client waits for its router at start (0: fail at once)"
+    )
     cell: str = Field(default="c1", description="The work cell's key chunk")
+    tls: TlsSettings | None = Field(
+        default_factory=default_tls,
+        description="Client certificate for a tls/ router (else $TELEPICK_TLS_CA/_CERT/_KEY)",
+    )
 
 
 def zenoh_config(settings: BusSettings) -> Any:
@@ -65,9 +98,22 @@ def zenoh_config(settings: BusSettings) -> Any:
         config.insert_json5("mode", json.dumps(settings.mode))
         if settings.connect:
             config.insert_json5("connect/endpoints", json.dumps(settings.connect))
+            if settings.mode == "client":
+                config.insert_json5("connect/timeout_ms", json.dumps(int(settings.connect_timeout_s * 1000)))
         if settings.listen:
             config.insert_json5("listen/endpoints", json.dumps(settings.listen))
         config.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
+        if settings.tls is not None:
+            from .certs import CertPaths
+            from .secure import client_tls
+
+            paths = CertPaths(settings.tls.ca, settings.tls.certificate, settings.tls.private_key)
+            missing = paths.missing()
+            if missing:
+                raise ConfigError(f"TLS file(s) not found: {', '.join(map(str, missing))}")
+            config.insert_json5("transport/link/tls", json.dumps(client_tls(paths)))
+    except ConfigError:
+        raise
     except Exception as error:  # zenoh raises ZError for bad files and values
         raise ConfigError(f"invalid Zenoh configuration: {error}") from error
     return config

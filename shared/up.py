@@ -3,6 +3,9 @@
 A Zenoh router (zenoh-python in router mode, loopback) in this process, and every built service
 in a process of its own connected to it. A service that dies is reported and restarted with
 exponential back-off; Ctrl-C (or SIGTERM) stops them all, politely first.
+
+``--secure`` (``certs`` given) runs the same on the closed bus: the router on TLS with client
+certificates and access control, each service with its own certificate from ``certs``.
 """
 
 from __future__ import annotations
@@ -16,8 +19,9 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
-from .router import open_router
+from .router import open_router, router_endpoints
 from .runtime import available_services
 
 __all__ = ["run_up"]
@@ -48,17 +52,43 @@ class _Child:
         log.info("started %s (pid %d)", self.name, self.process.pid)
 
 
-def run_up(*, listen: str, services: Sequence[str] | None = None, restart: bool = True) -> int:
-    """Run the router and the services until SIGINT/SIGTERM; returns the exit code."""
+def _service_env(listen: str, name: str, certs: Path | None) -> dict[str, str]:
+    env = {**os.environ, "TELEPICK_CONNECT": listen}
+    for variable in ("TELEPICK_TLS_CA", "TELEPICK_TLS_CERT", "TELEPICK_TLS_KEY"):
+        env.pop(variable, None)
+    if certs is not None:
+        from .secure import service_cert_paths
+
+        paths = service_cert_paths(certs, name)
+        env.update(
+            TELEPICK_TLS_CA=str(paths.ca.resolve()),
+            TELEPICK_TLS_CERT=str(paths.certificate.resolve()),
+            TELEPICK_TLS_KEY=str(paths.private_key.resolve()),
+        )
+    return env
+
+
+def run_up(
+    *,
+    listen: str | None = None,
+    services: Sequence[str] | None = None,
+    restart: bool = True,
+    certs: Path | None = None,
+) -> int:
+    """Run the router and the services until SIGINT/SIGTERM; returns the exit code.
+
+    With ``certs`` the router is the secure one and every service gets its own certificate.
+    """
     names = list(services or available_services())
+    endpoint = router_endpoints([listen] if listen else None, secure=certs is not None)[0]
+    envs = {n: _service_env(endpoint, n, certs) for n in names}  # a missing certificate fails here
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    router = open_router([listen])
-    log.info("router listening on %s", listen)
-    env = {**os.environ, "TELEPICK_CONNECT": listen}
+    router = open_router([endpoint], certs=certs)
+    log.info("%srouter listening on %s", "secure " if certs is not None else "", endpoint)
     children = [
-        _Child(n, [sys.executable, "-m", "telepick.cli", "run", n, "--connect", listen], env=env) for n in names
+        _Child(n, [sys.executable, "-m", "telepick.cli", "run", n, "--connect", endpoint], env=envs[n]) for n in names
     ]
     for child in children:
         child.start()
