@@ -95,6 +95,16 @@ def test_query_serve_with_progress_and_error_replies(bus_pair: tuple[ZenohBus, Z
     asyncio.run(main())
 
 
+async def _alive_soon(bus: ZenohBus, key: str, timeout_s: float = 10.0) -> list[str]:
+    """Liveliness queries race the token's propagation through the router: ask until it shows."""
+    deadline = asyncio.get_running_loop().time() + timeout_s
+    while True:
+        found = await bus.alive(key)
+        if found or asyncio.get_running_loop().time() > deadline:
+            return found
+        await asyncio.sleep(0.1)
+
+
 def test_liveliness_through_the_router(bus_pair: tuple[ZenohBus, ZenohBus]) -> None:
     async def main() -> None:
         a, b = bus_pair
@@ -102,7 +112,7 @@ def test_liveliness_through_the_router(bus_pair: tuple[ZenohBus, ZenohBus]) -> N
         token = b.declare_token(keys.health("c1", "robot"))
         change = await watch.next(5)
         assert (change.key, change.alive) == ("telepick/c1/health/robot", True)
-        assert await a.alive(keys.health("c1")) == ["telepick/c1/health/robot"]
+        assert await _alive_soon(a, keys.health("c1")) == ["telepick/c1/health/robot"]
         token.undeclare()
         change = await watch.next(5)
         assert (change.key, change.alive) == ("telepick/c1/health/robot", False)
