@@ -275,6 +275,33 @@ class _Counters:
         }
 
 
+class _BufferPool:
+    """Payload buffers by size, recycled once Zenoh has copied them away (any thread).
+
+    Writing a 1.5 MB frame into fresh pages costs page faults that take longer than the copy.
+    """
+
+    def __init__(self, per_size: int = 4) -> None:
+        self._free: dict[int, list[bytearray]] = {}
+        self._lock = threading.Lock()
+        self._per_size = per_size
+
+    def take(self, size: int) -> bytearray:
+        with self._lock:
+            free = self._free.get(size)
+            if free:
+                return free.pop()
+        return bytearray(size)
+
+    def give_back(self, buffer: bytearray) -> None:
+        with self._lock:
+            if len(self._free) > 16:
+                self._free.clear()  # payload sizes changed: forget the old ones
+            free = self._free.setdefault(len(buffer), [])
+            if len(free) < self._per_size:
+                free.append(buffer)
+
+
 class ZenohBus:
     """The bus over a real Zenoh session (client of a router by default)."""
 
@@ -288,7 +315,7 @@ class ZenohBus:
         self._encodings: dict[str, Any] = {}
         self._served = _Served()
         self._counters = _Counters()
-        self._scratch = threading.local()  # per-thread encode buffers, see codec.encode
+        self._pool = _BufferPool()
 
     @classmethod
     def open(cls, settings: BusSettings | None = None) -> ZenohBus:
@@ -325,15 +352,19 @@ class ZenohBus:
 
     def publish(self, key: str, message: Message, *, qos: Qos | None = None) -> None:
         """Publish a message; blocks briefly under congestion on streams that must not drop."""
-        scratch = self._scratch.__dict__.setdefault("buffers", {})
-        # The put copies the payload into Zenoh's buffers, so the scratch buffer is free again.
-        self.publish_raw(key, encode(message, scratch=scratch), encoding=encoding_for(message), qos=qos)
+        self.publish_raw(key, encode(message, allocate=self._pool.take), encoding=encoding_for(message), qos=qos)
 
     def publish_raw(
         self, key: str, payload: bytes | bytearray, *, encoding: str = RAW_ENCODING, qos: Qos | None = None
     ) -> None:
-        """Publish bytes as they are, with an encoding string (replay, bridges)."""
+        """Publish bytes as they are, with an encoding string (replay, bridges).
+
+        A bytearray payload is recycled for later encodes: the put has copied it into Zenoh's
+        buffers by the time it returns.
+        """
         self._publisher(key, qos or qos_for_key(key)).put(payload, encoding=self._encoding(encoding))
+        if isinstance(payload, bytearray):
+            self._pool.give_back(payload)
 
     def publish_raw_prepare(self, key: str, *, qos: Qos | None = None) -> None:
         """Declare the publisher of ``key`` now, so that its first put is not the slow one."""
@@ -448,8 +479,17 @@ class ZenohBus:
             key, EVENT, lambda c: c, on_close=lambda: holder and holder[0].undeclare()
         )
 
+        alive: set[str] = set()
+        lock = threading.Lock()
+
         def on_change(sample: Any) -> None:
-            sub.push_threadsafe(LivelinessChange(str(sample.key_expr), sample.kind == z.SampleKind.PUT))
+            # The history and the live declaration can both report one token: pass on changes only.
+            key, is_alive = str(sample.key_expr), sample.kind == z.SampleKind.PUT
+            with lock:
+                if is_alive == (key in alive):
+                    return
+                (alive.add if is_alive else alive.discard)(key)
+            sub.push_threadsafe(LivelinessChange(key, is_alive))
 
         holder.append(self.session.liveliness().declare_subscriber(key, on_change, history=True))
         return sub
@@ -470,11 +510,15 @@ class ZenohBus:
         return self._counters.snapshot()
 
     async def close(self) -> None:
+        await asyncio.to_thread(self.close_now)
+
+    def close_now(self) -> None:
+        """Undeclare everything and close the session (blocking)."""
         for pub in self._publishers.values():
             with contextlib.suppress(Exception):
                 pub.undeclare()
         self._publishers.clear()
-        await asyncio.to_thread(self.session.close)
+        self.session.close()
 
 
 def _intersects(a: str, b: str) -> bool:

@@ -84,7 +84,7 @@ def _cmd_health(args: argparse.Namespace) -> int:
     try:
         alive = asyncio.run(bus.alive(keys.health(settings.cell, name), timeout_s=args.timeout))
     finally:
-        bus.session.close()
+        bus.close_now()
     if not alive:
         print(f"{name}: no liveliness token on {keys.health(settings.cell, name)}", file=sys.stderr)
         return 1
@@ -167,7 +167,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         stats = replay(bus, messages, rate=args.rate, loop=args.loop, should_stop=stop.is_set, on_message=lambda _: bar.update())
     finally:
         bar.close()
-        bus.session.close()
+        bus.close_now()
     log.info("published %d messages (latest %.1f ms behind schedule)", stats.published, stats.late_max_ms)
     return 0
 

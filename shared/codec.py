@@ -8,6 +8,7 @@ so that a receiver (or a recording) knows which model a payload is without decod
 from __future__ import annotations
 
 import struct
+from collections.abc import Callable
 from typing import Any, TypeVar
 
 import msgpack
@@ -101,12 +102,11 @@ def _chunks(value: Any, out: list[Any]) -> None:
         out.append(_packer.pack(bytes(value) if isinstance(value, memoryview | bytearray) else value))
 
 
-def encode(message: Message, *, scratch: dict[int, bytearray] | None = None) -> bytes | bytearray:
+def encode(message: Message, *, allocate: Callable[[int], bytearray] | None = None) -> bytes | bytearray:
     """Serialise ``message`` to msgpack; arrays go in as raw bytes (one copy, into the payload).
 
-    ``scratch`` (size -> buffer) lets a sender that copies the payload away at once (a Zenoh
-    put does) reuse one buffer per payload size: writing into fresh pages costs page faults
-    that, for a 1.5 MB frame, take longer than the copy itself.
+    ``allocate(size)`` lets a sender recycle payload buffers: writing into fresh pages costs
+    page faults that, for a 1.5 MB frame, take longer than the copy itself.
     """
     fields = message.model_dump(mode="python")
     if not _has_arrays(type(message)):
@@ -114,13 +114,7 @@ def encode(message: Message, *, scratch: dict[int, bytearray] | None = None) -> 
     chunks: list[Any] = []
     _chunks(fields, chunks)
     size = sum(len(c) for c in chunks)
-    payload = scratch.get(size) if scratch is not None else None
-    if payload is None:
-        payload = bytearray(size)
-        if scratch is not None:
-            if len(scratch) >= 8:
-                scratch.clear()
-            scratch[size] = payload
+    payload = allocate(size) if allocate is not None else bytearray(size)
     # Slice assignment into one buffer: bytes.join is ~20x slower on memoryviews.
     position = 0
     for chunk in chunks:

@@ -80,7 +80,7 @@ def record(
                 on_progress(recorder.writer.messages, recorder.writer.bytes)
     finally:
         recorder.close()
-        bus.session.close()
+        bus.close_now()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     log.info("wrote %d messages (%d bytes) to %s", recorder.writer.messages, recorder.writer.bytes, path)

@@ -37,7 +37,7 @@ __all__ = ["SERVICES", "BusLogHandler", "available_services", "load_service", "r
 
 log = logging.getLogger("telepick.runtime")
 
-SERVICES = ("capture", "fusion", "detector", "objectdb", "planner", "robot")
+SERVICES = ("capture", "fusion", "detector", "objectdb", "planner", "robot", "ui")
 
 
 def load_service(name: str) -> ModuleType:

@@ -4,6 +4,7 @@ from .base import Message, NDArray, Pose, Struct, array_field, array_from_wire, 
 from .detector import DetectRequest
 from .objectdb import ObjectChange, ObjectInfo, ObjectList
 from .perception import Detection, Detections, FrameStats, ObjectTemplate
+from .planner import PickRequest, PlaceRequest, PlanProgress
 from .robot import JointState, RobotMode, SafetyStatus, Trajectory
 from .robot_sim import (
     Body,
@@ -38,6 +39,9 @@ __all__ = [
     "ObjectInfo",
     "ObjectList",
     "ObjectTemplate",
+    "PickRequest",
+    "PlaceRequest",
+    "PlanProgress",
     "PointCloud",
     "Pose",
     "RGBDFrame",

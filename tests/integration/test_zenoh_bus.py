@@ -131,3 +131,22 @@ def test_nothing_to_connect_to_is_a_clear_error() -> None:
 
     with pytest.raises(BusError, match="cannot open"):
         ZenohBus.open(BusSettings(connect=["tcp/127.0.0.1:1"], mode="client", connect_timeout_s=0))
+
+
+def test_mixed_sizes_keep_publication_order_across_keys(bus_pair: tuple[ZenohBus, ZenohBus]) -> None:
+    """Large payloads are put from a thread of their own; small ones must not overtake them."""
+
+    async def main() -> None:
+        a, b = bus_pair
+        received = b.subscribe_raw("ext/order/*")
+        keys_sent = [f"ext/order/{i % 3}" for i in range(30)]
+        payloads = [bytes([i]) * (2_000_000 if i % 4 == 0 else 10) for i in range(30)]
+        for key in set(keys_sent):
+            a.publish_raw_prepare(key)
+        assert a.wait_for_matching(set(keys_sent), timeout_s=5)
+        for key, payload in zip(keys_sent, payloads, strict=True):
+            a.publish_raw(key, payload)
+        got = [await received.next(10) for _ in payloads]
+        assert [(s.key, s.payload) for s in got] == list(zip(keys_sent, payloads, strict=True))
+
+    asyncio.run(main())

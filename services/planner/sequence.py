@@ -1,0 +1,432 @@
+"""Pick and place as a sequence of planned steps (no bus here: the service executes them).
+
+Pick: **pre-grasp** (a free-space OMPL motion to a pose ``approach_distance_m`` behind the grasp)
+-> **approach** (a straight TCP line onto the grasp) -> **close** -> **lift** (straight up).
+Place: **transport** (OMPL, object attached) -> **place** (straight down onto the surface below
+the target point) -> **open** -> **retreat** (straight back along the approach).
+
+Every step is planned before the arm moves: a pick is only started if its approach and lift are
+free too, a place only if its descent and retreat are. Grasps are tried in rank order (antipodal
+quality, approach from above; among the feasible ones the configuration nearest the arm's wins)
+and each is refused for a reason (no IK, collision at the grasp, approach blocked, ...); when all
+fail, the most common reasons are what the error says.
+
+Straight TCP lines are IK'd every ``line_step_m`` from the previous solution (same branch),
+refused if a joint jumps, and checked in ``contact`` collision mode (small margin, the object
+being handled not an obstacle); the free-space motions in ``free`` mode.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from telepick.robot.kinematics import GRIPPER_MAX_WIDTH_M, JointLimits, RobotModel
+
+from .collision import CellModel, CollisionChecker, ConvexObstacle, OrientedBox
+from .grasps import Grasp, rank_for_pick
+from .ik import IkSolver
+from .plan import PlanningError, plan_motion
+from .timing import TimedPath, time_path
+
+__all__ = ["HeldObject", "PickPlan", "PlacePlan", "SequenceError", "SequenceSettings", "Sequencer", "Step"]
+
+
+class SequenceError(Exception):
+    """A pick or place cannot be planned; ``reason`` says why, for the operator."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class SequenceSettings:
+    """Distances, speeds and budgets of the pick and place sequence."""
+
+    approach_distance_m: float = 0.10
+    lift_distance_m: float = 0.10
+    retreat_distance_m: float = 0.10
+    place_drop_m: float = 0.003  # the object is let go this far above the surface
+    line_step_m: float = 0.005
+    max_joint_step_rad: float = 0.15  # per line step: more is a branch flip
+    grasp_candidates: int = 100  # ranked grasps tried at most
+    preshape_clearance_m: float = 0.02  # the fingers open this much wider than the grasp to come in
+    feasible_grasps: int = 3  # feasible ones compared for closeness to the arm
+    planner: str = "rrtconnect"
+    plan_time_s: float = 1.0
+    simplify_time_s: float = 0.02
+    resolution_rad: float = 0.02
+    velocity_fraction: float = 0.6
+    acceleration_rad_s2: float = 8.0
+    line_velocity_fraction: float = 0.25
+    line_acceleration_rad_s2: float = 4.0
+    margin_m: float = 0.01
+    contact_margin_m: float = 0.003
+    octree_resolution_m: float = 0.01
+    place_yaws_deg: tuple[float, ...] = (0.0, 90.0, -90.0, 180.0, 45.0, -45.0, 135.0, -135.0)
+
+
+@dataclass(frozen=True)
+class Step:
+    """One thing the robot does: a motion (``path``) or a gripper command (``gripper_width_m``)."""
+
+    name: str
+    path: TimedPath | None = None
+    gripper_width_m: float | None = None
+    compute_time_s: float = 0.0
+
+    @property
+    def duration_s(self) -> float:
+        return 0.0 if self.path is None else self.path.duration_s
+
+
+@dataclass(frozen=True)
+class HeldObject:
+    """What the planner believes it holds: its shape and where it sits in the gripper."""
+
+    instance_id: str
+    vertices_in_object: np.ndarray
+    tcp_from_object: np.ndarray
+    world_from_object_at_pick: np.ndarray
+    width_m: float
+
+
+@dataclass(frozen=True)
+class PickPlan:
+    steps: list[Step]
+    world_from_tcp: np.ndarray
+    held: HeldObject
+    compute_time_s: float
+
+
+@dataclass(frozen=True)
+class PlacePlan:
+    steps: list[Step]
+    world_from_object: np.ndarray  # where the object will be let go
+    compute_time_s: float
+
+
+@dataclass
+class _Candidate:
+    score: float
+    world_from_tcp: np.ndarray
+    grasp: Grasp
+    q_grasp: np.ndarray
+    approach: np.ndarray  # joint path pre-grasp -> grasp
+    lift: np.ndarray  # grasp -> lifted
+    open_width_m: float  # the fingers' opening during the approach
+
+
+def _translated(pose: np.ndarray, offset_in_world: np.ndarray) -> np.ndarray:
+    out = pose.copy()
+    out[:3, 3] += offset_in_world
+    return out
+
+
+def _rotation_z(angle_rad: float) -> np.ndarray:
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+@dataclass
+class Sequencer:
+    """Plans picks and places on a :class:`CellModel` for the UR5e + 2F-85."""
+
+    model: RobotModel
+    cell: CellModel
+    limits: JointLimits
+    settings: SequenceSettings = field(default_factory=SequenceSettings)
+
+    def __post_init__(self) -> None:
+        self.ik = IkSolver.for_tcp(self.model, self.limits)
+        s = self.settings
+        self.checker = CollisionChecker(
+            self.model, self.cell, margin_m=s.margin_m, contact_margin_m=s.contact_margin_m,
+            octree_resolution_m=s.octree_resolution_m,
+        )  # fmt: skip
+        self.base_from_world = np.linalg.inv(self.cell.world_from_base)
+
+    def refresh(self) -> None:
+        """Rebuild the collision model after the cell model changed."""
+        self.base_from_world = np.linalg.inv(self.cell.world_from_base)
+        self.checker.rebuild()
+
+    # -- helpers ---------------------------------------------------------------------------
+    def _ik_all(self, world_from_tcp: np.ndarray, near: np.ndarray) -> list[np.ndarray]:
+        return self.ik.solve_all(self.base_from_world @ world_from_tcp, near=near)
+
+    def line(self, q_start: np.ndarray, world_from_start: np.ndarray, world_from_end: np.ndarray) -> np.ndarray | None:
+        """Joint path of a straight TCP line (position interpolated, orientation of the start)."""
+        distance = float(np.linalg.norm(world_from_end[:3, 3] - world_from_start[:3, 3]))
+        steps = max(int(np.ceil(distance / self.settings.line_step_m)), 1)
+        path = [np.asarray(q_start, dtype=float)]
+        for k in range(1, steps + 1):
+            pose = world_from_start.copy()
+            pose[:3, 3] = world_from_start[:3, 3] + (world_from_end[:3, 3] - world_from_start[:3, 3]) * k / steps
+            q = self.ik.solve_near(self.base_from_world @ pose, seed=path[-1])
+            if q is None or np.abs(q - path[-1]).max() > self.settings.max_joint_step_rad:
+                return None
+            path.append(q)
+        return np.array(path)
+
+    def _line_valid(self, path: np.ndarray) -> bool:
+        return self.checker.path_valid(path, resolution_rad=self.settings.resolution_rad) is None
+
+    def _transit(self, start: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        s = self.settings
+        result = plan_motion(
+            self.checker, start, goal, limits=self.limits, planner=s.planner, time_budget_s=s.plan_time_s,
+            simplify_budget_s=s.simplify_time_s, resolution_rad=s.resolution_rad,
+        )  # fmt: skip
+        return result.path
+
+    def _time(self, path: np.ndarray, *, line: bool) -> TimedPath:
+        s = self.settings
+        if line:
+            return time_path(path, self.limits, velocity_fraction=s.line_velocity_fraction, acceleration_rad_s2=s.line_acceleration_rad_s2)
+        return time_path(path, self.limits, velocity_fraction=s.velocity_fraction, acceleration_rad_s2=s.acceleration_rad_s2)
+
+    # -- pick ------------------------------------------------------------------------------
+    def plan_pick(
+        self,
+        q_now: np.ndarray,
+        *,
+        instance_id: str,
+        world_from_object: np.ndarray,
+        grasps: list[Grasp],
+        vertices_in_object: np.ndarray,
+    ) -> PickPlan:
+        """Plan pre-grasp, approach, close and lift for an object at ``world_from_object``."""
+        started = time.perf_counter()
+        s = self.settings
+        q_now = np.asarray(q_now, dtype=float)
+        checker = self.checker
+        checker.detach()
+        checker.set_gripper_width(GRIPPER_MAX_WIDTH_M)
+        checker.set_mode("free")
+        if not checker.is_valid(q_now):
+            pairs = ", ".join(f"{a} / {b}" for a, b in checker.collisions(q_now)[:3])
+            raise SequenceError(f"the arm's current configuration is in collision with the cell model ({pairs})")
+        # The object's own cloud points are not an obstacle (the fingers go around it); its hull
+        # is, except while approaching and lifting.
+        region = _object_region(vertices_in_object, world_from_object)
+        saved_ignored, saved_obstacles = list(self.cell.ignored), list(self.cell.obstacles)
+        self.cell.ignored.append(region)
+        self.cell.obstacles = [o for o in self.cell.obstacles if o.name != instance_id]
+        self.cell.obstacles.append(ConvexObstacle("target", np.asarray(vertices_in_object), world_from_object))
+        checker.rebuild()
+        planned = False
+        try:
+            ranked = rank_for_pick(grasps, world_from_object)
+            if not ranked:
+                raise SequenceError(f"{instance_id}: no grasp of its template approaches from above in this pose")
+            reasons: Counter[str] = Counter()
+            feasible: list[_Candidate] = []
+            for score, grasp, world_from_tcp in ranked[: s.grasp_candidates]:
+                candidate = self._try_grasp(q_now, score, grasp, world_from_tcp, vertices_in_object, world_from_object, reasons)
+                if candidate is not None:
+                    feasible.append(candidate)
+                    if len(feasible) >= s.feasible_grasps:
+                        break
+            if not feasible:
+                why = "; ".join(f"{reason} ({count})" for reason, count in reasons.most_common(3))
+                raise SequenceError(f"{instance_id}: none of {min(len(ranked), s.grasp_candidates)} grasps is feasible: {why}")
+            # Nearest to the arm among the feasible, with quality as the tie-breaker.
+            feasible.sort(key=lambda c: float(np.abs(c.approach[0] - q_now).max()) - 0.5 * c.score)
+            errors = []
+            for candidate in feasible:
+                checker.detach()
+                checker.set_gripper_width(GRIPPER_MAX_WIDTH_M)  # the fingers are open until pre-shaped
+                checker.set_mode("free")
+                plan_start = time.perf_counter()
+                try:
+                    transit = self._transit(q_now, candidate.approach[0])
+                except PlanningError as error:
+                    errors.append(error.reason)
+                    continue
+                transit_time = time.perf_counter() - plan_start
+                tcp_from_object = np.linalg.inv(candidate.world_from_tcp) @ world_from_object
+                held = HeldObject(instance_id, np.asarray(vertices_in_object), tcp_from_object, world_from_object, candidate.grasp.width_m)
+                steps = [
+                    Step("pre-grasp", self._time(transit, line=False), compute_time_s=transit_time),
+                    Step("pre-shape", gripper_width_m=candidate.open_width_m),
+                    Step("approach", self._time(candidate.approach, line=True)),
+                    Step("close", gripper_width_m=0.0),
+                    Step("lift", self._time(candidate.lift, line=True)),
+                ]
+                planned = True
+                return PickPlan(steps, candidate.world_from_tcp, held, time.perf_counter() - started)
+            raise SequenceError(f"{instance_id}: no collision-free motion to any feasible grasp ({errors[0]})")
+        finally:
+            # After a pick the object's old place stays empty; after a failure all is as before.
+            self.cell.ignored = saved_ignored + ([region] if planned else [])
+            self.cell.obstacles = [o for o in saved_obstacles if not (planned and o.name == instance_id)]
+            checker.rebuild()
+            checker.detach()
+            checker.set_mode("free")
+
+    def _try_grasp(
+        self,
+        q_now: np.ndarray,
+        score: float,
+        grasp: Grasp,
+        world_from_tcp: np.ndarray,
+        vertices_in_object: np.ndarray,
+        world_from_object: np.ndarray,
+        reasons: Counter[str],
+    ) -> _Candidate | None:
+        s = self.settings
+        for open_width in sorted({min(grasp.width_m + s.preshape_clearance_m, GRIPPER_MAX_WIDTH_M), GRIPPER_MAX_WIDTH_M}):
+            candidate = self._try_grasp_open(q_now, score, grasp, world_from_tcp, vertices_in_object, world_from_object, reasons, open_width)
+            if candidate is not None:
+                return candidate
+        return None
+
+    def _try_grasp_open(
+        self,
+        q_now: np.ndarray,
+        score: float,
+        grasp: Grasp,
+        world_from_tcp: np.ndarray,
+        vertices_in_object: np.ndarray,
+        world_from_object: np.ndarray,
+        reasons: Counter[str],
+        open_width: float,
+    ) -> _Candidate | None:
+        s = self.settings
+        checker = self.checker
+        checker.detach()
+        checker.set_gripper_width(open_width)
+        pre = world_from_tcp.copy()
+        pre[:3, 3] -= world_from_tcp[:3, 2] * s.approach_distance_m
+        solutions = self._ik_all(pre, q_now)
+        if not solutions:
+            reasons["pre-grasp out of reach"] += 1
+            return None
+        checker.set_mode("free")
+        solutions = [q for q in solutions if checker.is_valid(q)]
+        if not solutions:
+            reasons["pre-grasp in collision"] += 1
+            return None
+        checker.set_mode("contact")
+        for q_pre in solutions[:2]:
+            approach = self.line(q_pre, pre, world_from_tcp)
+            if approach is None:
+                reasons["approach line not reachable"] += 1
+                continue
+            if not self._line_valid(approach):
+                reasons["approach in collision"] += 1
+                continue
+            q_grasp = approach[-1]
+            lifted = _translated(world_from_tcp, np.array([0.0, 0.0, s.lift_distance_m]))
+            lift = self.line(q_grasp, world_from_tcp, lifted)
+            if lift is None:
+                reasons["lift not reachable"] += 1
+                continue
+            tcp_from_object = np.linalg.inv(world_from_tcp) @ world_from_object
+            checker.set_gripper_width(grasp.width_m)
+            checker.attach(vertices_in_object, tcp_from_object)
+            checker.set_mode("contact")
+            lift_ok = self._line_valid(lift)
+            checker.set_mode("free")
+            lift_end_ok = checker.is_valid(lift[-1])
+            checker.detach()
+            checker.set_gripper_width(open_width)
+            checker.set_mode("contact")
+            if not lift_ok or not lift_end_ok:
+                reasons["lift in collision"] += 1
+                continue
+            return _Candidate(score, world_from_tcp, grasp, q_grasp, approach, lift, open_width)
+        return None
+
+    # -- place -----------------------------------------------------------------------------
+    def plan_place(self, q_now: np.ndarray, held: HeldObject, target_in_world: np.ndarray) -> PlacePlan:
+        """Plan transport, descent, open and retreat to set ``held`` down at ``target_in_world``."""
+        started = time.perf_counter()
+        s = self.settings
+        q_now = np.asarray(q_now, dtype=float)
+        target = np.asarray(target_in_world, dtype=float)
+        checker = self.checker
+        vertices = held.vertices_in_object
+        rotation = held.world_from_object_at_pick[:3, :3]
+        footprint_radius = float(np.linalg.norm((vertices @ rotation.T)[:, :2], axis=1).max())
+        surface = self.cell.surface_height(target[:2], footprint_radius + 0.005)
+        if surface > self.cell.table_height_m + 0.015:
+            raise SequenceError(
+                f"the place at ({target[0]:.3f}, {target[1]:.3f}) is occupied: something stands "
+                f"{(surface - self.cell.table_height_m) * 1000:.0f} mm high within the object's footprint"
+            )
+        reasons: Counter[str] = Counter()
+        for yaw in s.place_yaws_deg:
+            turned = _rotation_z(np.deg2rad(yaw)) @ rotation
+            lowest = float((vertices @ turned.T)[:, 2].min())
+            world_from_object = np.eye(4)
+            world_from_object[:3, :3] = turned
+            world_from_object[:3, 3] = [target[0], target[1], surface - lowest + s.place_drop_m]
+            world_from_tcp = world_from_object @ np.linalg.inv(held.tcp_from_object)
+            above = _translated(world_from_tcp, np.array([0.0, 0.0, s.lift_distance_m]))
+            checker.set_gripper_width(held.width_m)
+            checker.attach(vertices, held.tcp_from_object)
+            checker.set_mode("free")
+            solutions = [q for q in self._ik_all(above, q_now) if checker.is_valid(q)]
+            if not solutions:
+                reasons["above the place: no collision-free IK"] += 1
+                checker.detach()
+                continue
+            q_above = solutions[0]
+            descent = self.line(q_above, above, world_from_tcp)
+            checker.set_mode("contact")
+            if descent is None or not self._line_valid(descent):
+                reasons["descent blocked or out of reach"] += 1
+                checker.detach()
+                continue
+            checker.detach()
+            checker.set_gripper_width(GRIPPER_MAX_WIDTH_M)
+            back = world_from_tcp.copy()
+            back[:3, 3] -= world_from_tcp[:3, 2] * s.retreat_distance_m
+            retreat = self.line(descent[-1], world_from_tcp, back)
+            checker.set_mode("contact")
+            if retreat is None or not self._line_valid(retreat):
+                reasons["retreat blocked or out of reach"] += 1
+                continue
+            checker.set_gripper_width(held.width_m)
+            checker.attach(vertices, held.tcp_from_object)
+            checker.set_mode("free")
+            plan_start = time.perf_counter()
+            try:
+                transit = self._transit(q_now, q_above)
+            except PlanningError as error:
+                reasons[f"transport: {error.reason}"] += 1
+                checker.detach()
+                continue
+            transit_time = time.perf_counter() - plan_start
+            checker.detach()
+            steps = [
+                Step("transport", self._time(transit, line=False), compute_time_s=transit_time),
+                Step("place", self._time(descent, line=True)),
+                Step("open", gripper_width_m=GRIPPER_MAX_WIDTH_M),
+                Step("retreat", self._time(retreat, line=True)),
+            ]
+            return PlacePlan(steps, world_from_object, time.perf_counter() - started)
+        checker.detach()
+        why = "; ".join(f"{reason} ({count})" for reason, count in reasons.most_common(3))
+        raise SequenceError(f"cannot place {held.instance_id} at ({target[0]:.3f}, {target[1]:.3f}, {target[2]:.3f}): {why}")
+
+    def object_placed(self, held: HeldObject, world_from_object: np.ndarray) -> None:
+        """Remember a placed object: its hull stands at the new place (the old one is empty)."""
+        self.cell.obstacles = [o for o in self.cell.obstacles if o.name != held.instance_id]
+        self.cell.obstacles.append(ConvexObstacle(held.instance_id, held.vertices_in_object, world_from_object))
+        self.checker.rebuild()
+
+
+def _object_region(vertices_in_object: np.ndarray, world_from_object: np.ndarray, margin_m: float = 0.012) -> OrientedBox:
+    """The object's bounding box (plus a margin) as a region of the world."""
+    vertices = np.asarray(vertices_in_object, dtype=float)
+    low, high = vertices.min(axis=0), vertices.max(axis=0)
+    pose = np.asarray(world_from_object, dtype=float).copy()
+    pose[:3, 3] = pose[:3, :3] @ ((low + high) / 2) + pose[:3, 3]
+    return OrientedBox(pose, (high - low) / 2 + margin_m)

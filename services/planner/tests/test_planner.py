@@ -1,0 +1,170 @@
+"""The planner's modules: IK, grasps, collision-aware planning, timing and one pick and place in the twin."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from telepick.objectdb.files import sample_surface
+from telepick.planner.collision import CellModel, CollisionChecker, default_boxes
+from telepick.planner.grasps import GripperGeometry, antipodal_grasps
+from telepick.planner.ik import IkSolver
+from telepick.planner.plan import PlanningError, plan_motion
+from telepick.planner.sequence import SequenceError, Sequencer
+from telepick.planner.timing import time_path
+from telepick.robot.kinematics import RobotModel, ur5e_limits
+from telepick.robot.scan import scan_waypoints
+from telepick.robot.trajectory import JointSpline, check_limits
+from telepick.robot.world import box_mesh, build_world
+
+
+@pytest.fixture(scope="module")
+def model() -> RobotModel:
+    return RobotModel()
+
+
+@pytest.fixture(scope="module")
+def world():
+    return build_world(seed=3, object_count=3)
+
+
+@pytest.fixture(scope="module")
+def start(model: RobotModel, world) -> np.ndarray:
+    return scan_waypoints(model, world_from_base=world.world_from_base, table_height_m=0.4)[-1]
+
+
+def test_ik_round_trips_and_prefers_the_nearest_solution(model: RobotModel) -> None:
+    ik = IkSolver.for_tcp(model)
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        q = rng.uniform(-np.pi, np.pi, 6)
+        target = model.base_from_tcp(q)
+        solutions = ik.solve_all(target, near=q)
+        assert solutions, "a pose the arm reached must have an IK solution"
+        for solution in solutions:
+            np.testing.assert_allclose(model.base_from_tcp(solution), target, atol=1e-6)
+        np.testing.assert_allclose(solutions[0], q, atol=1e-5)
+
+
+def test_ik_refuses_a_pose_out_of_reach(model: RobotModel) -> None:
+    far = np.eye(4)
+    far[:3, 3] = [1.5, 0.0, 0.2]
+    assert IkSolver.for_tcp(model).solve_all(far, near=np.zeros(6)) == []
+
+
+def _box_grasps(size: tuple[float, float, float]):
+    vertices, triangles = box_mesh(size)
+    points, normals, _ = sample_surface(vertices, triangles, count=4000)
+    return antipodal_grasps(points, normals)
+
+
+def test_box_grasps_close_across_a_side_within_the_stroke() -> None:
+    grasps = _box_grasps((0.04, 0.06, 0.10))
+    assert grasps
+    widths = {round(g.width_m, 3) for g in grasps}
+    assert widths <= {0.04, 0.06}  # across the 40 or 60 mm sides; 100 mm exceeds the stroke
+    for grasp in grasps[:50]:
+        axis = grasp.object_from_tcp[:3, 0]
+        assert np.max(np.abs(axis)) > np.cos(np.arctan(0.4))  # closing along a face normal: in the cone
+
+
+def test_a_box_wider_than_the_stroke_has_no_grasp_across_it() -> None:
+    stroke = GripperGeometry().max_width_m
+    grasps = _box_grasps((0.10, 0.12, 0.03))
+    assert all(g.width_m < stroke for g in grasps)
+    assert all(abs(g.object_from_tcp[2, 0]) > 0.98 for g in grasps)  # only across the 30 mm height
+
+
+def test_a_sphere_offers_no_antipodal_grasp_beyond_the_stroke() -> None:
+    rng = np.random.default_rng(1)
+    normals = rng.normal(size=(3000, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    assert antipodal_grasps(normals * 0.06, normals) == []  # 120 mm across
+
+
+def _cell_with_objects(world) -> CellModel:
+    points = np.concatenate([b.surface_points @ b.world_from_body[:3, :3].T + b.world_from_body[:3, 3] for b in world.objects])
+    return CellModel(world_from_base=world.world_from_base, boxes=default_boxes(), cloud_points=points)
+
+
+def test_a_plan_never_crosses_the_cell_model(model: RobotModel, world, start: np.ndarray) -> None:
+    checker = CollisionChecker(model, _cell_with_objects(world))
+    ik = IkSolver.for_tcp(model)
+    base_from_world = np.linalg.inv(world.world_from_base)
+    rng = np.random.default_rng(2)
+    planned = 0
+    for _ in range(8):
+        target = np.eye(4)
+        target[:3, :3] = np.diag([1.0, -1.0, -1.0])
+        target[:3, 3] = [*rng.uniform(-0.3, 0.3, 2), 0.5]
+        goals = [q for q in ik.solve_all(base_from_world @ target, near=start) if checker.is_valid(q)]
+        if not goals:
+            continue
+        result = plan_motion(checker, start, goals[0], limits=ur5e_limits())
+        timed = time_path(result.path, ur5e_limits())
+        check_limits(JointSpline.through(timed.times_s, timed.positions_rad, timed.velocities_rad_s), ur5e_limits(), list("abcdef"))
+        # Every executed sample, not only the waypoints, is free.
+        assert all(checker.is_valid(q) for q in timed.positions_rad)
+        planned += 1
+    assert planned >= 4
+
+
+def test_a_goal_inside_the_table_is_refused_with_the_reason(model: RobotModel, world, start: np.ndarray) -> None:
+    checker = CollisionChecker(model, _cell_with_objects(world))
+    ik = IkSolver.for_tcp(model)
+    inside = np.eye(4)
+    inside[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    inside[:3, 3] = [0.1, 0.1, 0.38]  # the TCP inside the table top
+    goal = ik.solve(np.linalg.inv(world.world_from_base) @ inside, near=start)
+    assert goal is not None
+    with pytest.raises(PlanningError, match="goal configuration is in collision.*table_top"):
+        plan_motion(checker, start, goal, limits=ur5e_limits())
+
+
+def test_an_unreachable_place_is_refused_with_a_clear_reason(model: RobotModel, world, start: np.ndarray) -> None:
+    from telepick.planner.sequence import HeldObject
+
+    body = world.objects[0]
+    sequencer = Sequencer(model, _cell_with_objects(world), ur5e_limits())
+    held = HeldObject(body.name, body.hull_vertices, np.eye(4), body.world_from_body.copy(), 0.04)
+    with pytest.raises(SequenceError, match="cannot place .* at \\(1.500"):
+        sequencer.plan_place(start, held, np.array([1.5, 0.0, 0.4]))
+
+
+def test_one_pick_and_place_in_the_twin(model: RobotModel, start: np.ndarray) -> None:
+    from telepick.messages import Trajectory
+    from telepick.messages.robot_sim import ExecuteState, GripperCommand
+    from telepick.robot.kinematics import JOINT_NAMES
+    from telepick.robot.sim import SimDriver
+
+    world = build_world(seed=5, object_count=3)
+    driver = SimDriver(model=model, world=world, limits=ur5e_limits(), initial_positions_rad=start, epoch_nanos=0)
+    sequencer = Sequencer(model, _cell_with_objects(world), ur5e_limits())
+    body = world.objects[-1]
+    points, normals, _ = sample_surface(body.vertices, body.triangles, count=5000)
+
+    def run(steps) -> None:
+        for step in steps:
+            if step.path is not None:
+                p = step.path
+                motion = driver.start(Trajectory(stamp_nanos=0, joint_names=JOINT_NAMES, positions_rad=p.positions_rad,
+                                                 times_from_start_s=p.times_s, velocities_rad_s=p.velocities_rad_s))  # fmt: skip
+                driver.advance(p.duration_s + 0.02)
+                assert motion.outcome is ExecuteState.SUCCEEDED, (step.name, motion.message)
+            else:
+                gripper = driver.start_gripper(GripperCommand(stamp_nanos=0, width_m=step.gripper_width_m, speed_m_s=0.15))
+                while not gripper.done.is_set():
+                    driver.advance(0.01)
+
+    pick = sequencer.plan_pick(driver.q, instance_id=body.name, world_from_object=body.world_from_body.copy(),
+                               grasps=antipodal_grasps(points, normals), vertices_in_object=body.hull_vertices)  # fmt: skip
+    run(pick.steps)
+    assert world.holding == body.name
+    target = np.array([-0.25, 0.2, 0.4])
+    place = sequencer.plan_place(driver.q, pick.held, target)
+    run(place.steps)
+    assert world.holding is None
+    lying = world.body(body.name).world_from_body
+    assert np.linalg.norm(lying[:2, 3] - target[:2]) < 0.01
+    expected = place.world_from_object[2, 3] - sequencer.settings.place_drop_m
+    assert abs(lying[2, 3] - expected) < 0.005

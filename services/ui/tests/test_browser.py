@@ -1,0 +1,300 @@
+"""The console in a real browser against the twin on a real Zenoh router (loopback).
+
+Headless Chromium from Debian (no browser download), driven by Playwright. The robot, capture,
+fusion, objectdb and detector services run as processes (``telepick run``), the ui service in
+this process. The operator's workflow by the button labels: the page loads with every button,
+Scan builds a model that the left view draws, Initialization fills the pick list, Reconstruction
+shows a mesh, Pick Up goes to the planner (or says in plain words that it is missing), Stop
+reaches the robot. Screenshots of each step land in ``artifacts/ui/`` (ignored by git) and in
+pytest's tmp dir.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from telepick import keys
+from telepick.bus import ZenohBus
+from telepick.config import BusSettings
+from telepick.messages import Detection, Detections, ObjectTemplate, StopCommand, World
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+
+playwright_api = pytest.importorskip("playwright.async_api")
+
+from telepick.ui.browser import chromium_path  # noqa: E402
+
+if chromium_path() is None:
+    pytest.skip("no Chromium (apt-get install chromium)", allow_module_level=True)
+
+BUTTONS = ["Scan", "Initialization", "Reconstruction", "Select", "Pick Up", "Place", "Stop"]
+SERVICES = ["robot", "capture", "fusion", "objectdb", "detector"]
+REPO = Path(__file__).resolve().parents[3]
+INITIALIZE_S = 30
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture(scope="module")
+def artifacts(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = REPO / "artifacts" / "ui"
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    return out
+
+
+@pytest.fixture(scope="module")
+def twin(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """A router and the twin's services as processes; yields the router's endpoint."""
+    from telepick.router import open_router
+
+    tmp = tmp_path_factory.mktemp("twin")
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    router = open_router([endpoint])
+    env = {
+        **os.environ,
+        "TELEPICK_CONNECT": endpoint,
+        "TELEPICK_OBJECTDB_DATABASE_PATH": str(tmp / "objects.sqlite"),
+        "TELEPICK_ROBOT_SIM__WORLD__OBJECT_COUNT": "2",
+        "TELEPICK_ROBOT_SIM__WORLD__SEED": "3",
+        # a small, slow camera: two shared cores render, fuse and serve a browser
+        "TELEPICK_CAPTURE_FPS": "4",
+        "TELEPICK_CAPTURE_SIM__WIDTH": "320",
+        "TELEPICK_CAPTURE_SIM__HEIGHT": "240",
+        "TELEPICK_CAPTURE_SIM__FX": "175",
+        "TELEPICK_CAPTURE_SIM__FY": "175",
+        "TELEPICK_CAPTURE_SIM__CX": "159.5",
+        "TELEPICK_CAPTURE_SIM__CY": "119.5",
+        "TELEPICK_FUSION_STREAM__CLOUD_PERIOD_S": "1.0",
+        "TELEPICK_DETECTOR_DETECT_ON_NEW_MODEL": "false",
+    }
+    processes = []
+    for name in SERVICES:
+        log = open(tmp / f"{name}.log", "wb")  # noqa: SIM115 - closed with the process
+        processes.append(
+            (subprocess.Popen([sys.executable, "-m", "telepick.cli", "run", name, "--connect", endpoint], stderr=log, env=env), log)
+        )
+    try:
+        yield endpoint
+    finally:
+        for process, _ in processes:
+            process.terminate()
+        for process, log in processes:
+            try:
+                process.wait(15)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+            log.close()
+        router.close()
+
+
+async def _canvas_filled(page: Any, world_point: list[float], half: int = 40) -> float:
+    """Share of pixels around a world point's projection in the left view that are not background."""
+    return await page.evaluate(
+        """([p, half]) => {
+            const t = window.telepick, canvas = t.views.left.renderer.domElement;
+            const rect = canvas.getBoundingClientRect();
+            const s = t.project(p);
+            const x = Math.round(s.x - rect.left - half), y = Math.round(s.y - rect.top - half);
+            const c = document.createElement('canvas');
+            c.width = 2 * half; c.height = 2 * half;
+            const g = c.getContext('2d');
+            g.drawImage(canvas, x, y, 2 * half, 2 * half, 0, 0, 2 * half, 2 * half);
+            const d = g.getImageData(0, 0, 2 * half, 2 * half).data;
+            let filled = 0;
+            for (let i = 0; i < d.length; i += 4) {
+                const bg = Math.abs(d[i] - 0x2b) + Math.abs(d[i + 1] - 0x30) + Math.abs(d[i + 2] - 0x36);
+                if (bg > 40) filled += 1;
+            }
+            return filled / (d.length / 4);
+        }""",
+        [world_point, half],
+    )
+
+
+async def _idle(page: Any, timeout_s: float) -> None:
+    await page.wait_for_function(
+        "window.telepick.state.status && !window.telepick.state.status.task", timeout=timeout_s * 1000
+    )
+
+
+async def _put_templates(bus: ZenohBus) -> list[str]:
+    """The twin's objects as templates in objectdb (what an operator's Select would store)."""
+    from telepick.objectdb.files import template_from_file
+    from telepick.robot.assets import asset_path
+
+    world = await bus.subscribe(keys.sim_world(bus.cell), World).next(30)
+    names = []
+    for body in world.bodies:
+        if not body.mesh:
+            continue
+        name = body.mesh.rsplit("/", 1)[-1].removesuffix(".ply")
+        if name in names:
+            continue
+        template = template_from_file(name, asset_path(body.mesh), stamp_nanos=time.time_ns())
+        async for _ in bus.query(keys.objectdb_object(bus.cell, name), ObjectTemplate, payload=template, timeout_s=20):
+            break
+        names.append(name)
+    return names
+
+
+async def _ground_truth(bus: ZenohBus) -> Detections:
+    """Detections at the twin's true object poses (what a perfect detector would say)."""
+    import numpy as np
+
+    from telepick.robot.assets import asset_path, read_mesh
+
+    world = await bus.subscribe(keys.sim_world(bus.cell), World).next(10)
+    found = []
+    for body in world.bodies:
+        if not body.mesh:
+            continue
+        name = body.mesh.rsplit("/", 1)[-1].removesuffix(".ply")
+        vertices, _ = read_mesh(asset_path(body.mesh))
+        pose = np.asarray(body.world_from_body)
+        corners = vertices @ pose[:3, :3].T + pose[:3, 3]
+        found.append(
+            Detection(
+                instance_id=f"{name}#1", name=name, world_from_object=pose, score=1.0, fitness=1.0, rmse_m=0.0,
+                bbox_min_m=corners.min(axis=0), bbox_max_m=corners.max(axis=0),
+            )
+        )  # fmt: skip
+    return Detections(stamp_nanos=time.time_ns(), detections=found)
+
+
+def test_operator_workflow_in_headless_chromium(twin: str, artifacts: Path, tmp_path: Path) -> None:
+    from telepick.ui import service
+    from telepick.ui.browser import launch
+    from telepick.ui.config import UiSettings
+
+    shots: list[Path] = []
+
+    async def shot(page: Any, name: str) -> None:
+        path = artifacts / f"{len(shots) + 1:02d}_{name}.png"
+        await page.screenshot(path=str(path))
+        shutil.copy(path, tmp_path / path.name)
+        shots.append(path)
+
+    async def main() -> None:
+        settings = UiSettings(
+            http={"port": 0}, bus=BusSettings(connect=[twin]),
+            tasks={"scan_speed": 1.0, "initialize_timeout_s": INITIALIZE_S},
+        )  # fmt: skip
+        ui_bus = ZenohBus.open(settings.bus)
+        probe = ZenohBus.open(settings.bus)
+        started: asyncio.Future[Any] = asyncio.get_running_loop().create_future()
+        ui = asyncio.create_task(service.run(settings, ui_bus, started=started))
+        stops = probe.subscribe(keys.robot_stop(probe.cell), StopCommand)
+        try:
+            await asyncio.wait({started, ui}, timeout=30, return_when=asyncio.FIRST_COMPLETED)
+            if ui.done():
+                ui.result()  # the service's own error
+            port, console = started.result()
+            async with playwright_api.async_playwright() as playwright:
+                browser = await launch(playwright)
+                page = await browser.new_page(viewport={"width": 1600, "height": 900})
+                errors: list[str] = []
+                page.on("pageerror", lambda e: errors.append(str(e)))
+                await page.goto(f"http://127.0.0.1:{port}/")
+                # every button, by its exact label
+                for label in BUTTONS:
+                    assert await page.get_by_role("button", name=label, exact=True).count() == 1, label
+                await page.evaluate("window.telepick.robotReady")
+                # the services come up (robot first: it publishes the twin)
+                await page.wait_for_function(
+                    "(() => { const s = window.telepick.state.status; return s && "
+                    + " && ".join(f"s.services.{n}.alive" for n in SERVICES)
+                    + " && window.telepick.state.lastRobot; })()",
+                    timeout=120_000,
+                )
+                names = await _put_templates(probe)
+                assert names
+                await asyncio.sleep(0.5)
+                await shot(page, "loaded")
+                empty = await _canvas_filled(page, [0.0, 0.0, 0.4])
+
+                # Scan -> a model in the left view, with visible progress meanwhile
+                await page.get_by_role("button", name="Scan", exact=True).click()
+                await page.wait_for_function("window.telepick.state.status?.task?.name === 'Scan'", timeout=10_000)
+                await page.wait_for_function("(window.telepick.state.status?.task?.fraction ?? 0) > 0.3", timeout=60_000)
+                assert "Scan:" in await page.locator("#task-text").inner_text()
+                await shot(page, "scanning")
+                await _idle(page, 90)
+                await page.wait_for_function("window.telepick.state.cloud !== null", timeout=30_000)
+                await asyncio.sleep(1.5)  # the last model of the scan
+                await shot(page, "scanned")
+                filled = await _canvas_filled(page, [0.0, 0.0, 0.4])
+                assert filled > 0.3 and filled > empty + 0.15, (empty, filled)
+                assert console.cloud is not None and len(console.cloud.points) > 10_000
+
+                # Initialization -> the pick list and the right view. On two shared cores the
+                # detector may need minutes; past INITIALIZE_S the console must say so in plain
+                # words, and the twin's ground truth stands in for its detections.
+                await page.get_by_role("button", name="Initialization", exact=True).click()
+                await page.wait_for_function("window.telepick.state.status?.task", timeout=10_000)
+                await page.wait_for_function(
+                    "/Initialization: .* \\d+ s/.test(document.getElementById('task-text').textContent)", timeout=10_000
+                )  # the elapsed time shows while it works
+                await _idle(page, INITIALIZE_S + 15)
+                activity = await page.locator("#activity").inner_text()
+                if await page.locator("#picklist li[data-id]").count() == 0:
+                    assert f"no answer within {INITIALIZE_S} s" in activity, activity
+                    probe.publish(keys.detector_detections(probe.cell), await _ground_truth(probe))
+                await page.wait_for_function("document.querySelectorAll('#picklist li[data-id]').length > 0", timeout=10_000)
+                await asyncio.sleep(1.0)
+                await shot(page, "initialized")
+
+                # Reconstruction -> the mesh replaces the cloud
+                await page.get_by_role("button", name="Reconstruction", exact=True).click()
+                await page.wait_for_function("window.telepick.state.status?.task", timeout=10_000)
+                await _idle(page, 120)
+                await page.wait_for_function("window.telepick.state.mesh !== null", timeout=10_000)
+                await asyncio.sleep(0.5)
+                await shot(page, "reconstructed")
+                assert await _canvas_filled(page, [0.0, 0.0, 0.4]) > 0.3
+
+                # Pick Up on the first detected instance: the planner's job
+                await page.locator("#picklist li[data-id]").first.click()
+                await page.get_by_role("button", name="Pick Up", exact=True).click()
+                await asyncio.sleep(1.0)
+                await _idle(page, 180)
+                await shot(page, "pick_up")
+                activity = await page.locator("#activity").inner_text()
+                if "planner" in activity.lower() and "failed" in activity.lower():
+                    pass  # no planner yet: the operator is told so in plain words (checked below)
+                assert "Pick Up" in activity
+
+                # Stop reaches the robot at once
+                await page.get_by_role("button", name="Stop", exact=True).click()
+                stop = await stops.next(5)
+                assert "Stop" in stop.reason
+                await shot(page, "stopped")
+                assert not errors, errors
+                await browser.close()
+        finally:
+            ui.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await ui
+            await ui_bus.close()
+            await probe.close()
+
+    asyncio.run(main())
+    assert len(shots) == 7
