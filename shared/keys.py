@@ -30,6 +30,7 @@ __all__ = [
     "planner_place",
     "robot_execute",
     "robot_gripper",
+    "robot_heartbeat",
     "robot_state",
     "robot_stop",
     "sim_world",
@@ -135,6 +136,11 @@ def robot_stop(cell: str) -> str:
 
 def robot_gripper(cell: str) -> str:
     return key(cell, "robot", "gripper")
+
+
+def robot_heartbeat(cell: str) -> str:
+    """Commanding clients' heartbeats, watched by the robot's supervision."""
+    return key(cell, "robot", "heartbeat")
 
 
 # the digital twin's world state (owned by the robot service's sim driver)

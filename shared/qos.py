@@ -53,6 +53,7 @@ _BY_STREAM: dict[str, Qos] = {
     "stop": COMMAND,
     "execute": COMMAND,
     "gripper": COMMAND,
+    "heartbeat": COMMAND,
     "pick": COMMAND,
     "place": COMMAND,
     "reset": COMMAND,

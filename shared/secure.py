@@ -79,8 +79,13 @@ OBSERVE_MESSAGES = ("declare_subscriber", "declare_liveliness_subscriber", "live
 OWNER_MESSAGES = ("put", "delete", "declare_queryable", "liveliness_token")
 # Who may move the arm, and the keys that move it.
 COMMANDERS = ("planner", "ui")
-ROBOT_COMMAND_KEYS = ("telepick/*/robot/execute", "telepick/*/robot/stop", "telepick/*/robot/gripper")
-ROBOT_COMMAND_PUT_KEYS = ("telepick/*/robot/stop", "telepick/*/robot/gripper")
+ROBOT_COMMAND_KEYS = (
+    "telepick/*/robot/execute",
+    "telepick/*/robot/stop",
+    "telepick/*/robot/gripper",
+    "telepick/*/robot/heartbeat",
+)
+ROBOT_COMMAND_PUT_KEYS = ("telepick/*/robot/stop", "telepick/*/robot/gripper", "telepick/*/robot/heartbeat")
 # What only the robot says or serves.
 ROBOT_OUTPUT_KEYS = ("telepick/*/robot/state", "telepick/*/sim/**", "telepick/*/health/robot")
 

@@ -1,4 +1,7 @@
-"""``telepick scan``: drive the default scan path through the bus (robot moves, capture streams)."""
+"""``telepick scan``: drive the default scan path through the bus (robot moves, capture streams).
+
+``telepick emulate-ur``: a UR e-Series controller on the network, for ur-rtde and the ``ur`` driver.
+"""
 
 from __future__ import annotations
 
@@ -19,6 +22,24 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the robot's state")
     add_bus_arguments(p)
     p.set_defaults(func=_cmd_scan)
+
+    from .ur_emulator import add_arguments
+
+    e = subparsers.add_parser(
+        "emulate-ur",
+        help="emulate a UR controller (RTDE 30004, dashboard 29999, scripts 30001-3, gripper 63352)",
+        description="A pure-Python UR e-Series controller: ur-rtde connects, reads state and moves it. "
+        "Type fault commands on stdin (help lists them) or send them to the control port.",
+    )
+    add_arguments(e)
+    e.set_defaults(func=_cmd_emulate_ur)
+
+
+def _cmd_emulate_ur(args: argparse.Namespace) -> int:
+    from .ur_emulator import config_from_args, run_foreground
+
+    logging.getLogger("telepick.robot.emulator").setLevel(logging.INFO)
+    return run_foreground(config_from_args(args))
 
 
 def _cmd_scan(args: argparse.Namespace) -> int:

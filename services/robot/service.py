@@ -7,6 +7,10 @@
 | ``robot/execute`` | Trajectory -> ExecuteProgress... | queryable | progress at ``progress_rate_hz`` |
 | ``robot/stop`` | StopCommand | in | |
 | ``robot/gripper`` | GripperCommand (-> GripperState if queried) | in + queryable | |
+| ``robot/heartbeat`` | Health (the commanding client's) | in | >= 1 / ``heartbeat_timeout_s`` |
+
+Every command passes the :class:`~telepick.robot.supervision.Supervisor` first (limits, speed
+cap, workspace box, heartbeat); ``robot/stop`` reaches the driver before anything else runs.
 """
 
 from __future__ import annotations
@@ -22,13 +26,14 @@ import numpy as np
 from telepick import keys
 from telepick.bus import Bus, Request
 from telepick.errors import ConfigError
-from telepick.messages import JointState, Trajectory
+from telepick.messages import Health, JointState, Trajectory
 from telepick.messages.robot_sim import ExecuteProgress, GripperCommand, GripperState, StopCommand
 
 from .config import RobotSettings
 from .driver import RobotDriver
-from .kinematics import RobotModel, ur5e_limits
+from .kinematics import JointLimits, RobotModel, ur5e_limits
 from .sim import SimDriver
+from .supervision import Supervisor
 from .world import CellLayout, build_world
 
 __all__ = ["Settings", "create_driver", "run"]
@@ -38,10 +43,35 @@ Settings = RobotSettings
 log = logging.getLogger("telepick.robot")
 
 
+def joint_limits(settings: RobotSettings) -> JointLimits:
+    """The UR5e's limits with the configured acceleration and velocity share."""
+    limits = ur5e_limits(acceleration_rad_s2=settings.limits.acceleration_rad_s2)
+    return type(limits)(
+        limits.lower_rad,
+        limits.upper_rad,
+        limits.velocity_rad_s * settings.limits.velocity_fraction,
+        limits.acceleration_rad_s2,
+    )
+
+
 def create_driver(settings: RobotSettings, *, epoch_nanos: int | None = None) -> RobotDriver:
     """The driver ``settings.driver`` names, built from the settings."""
+    if settings.driver == "ur":
+        try:
+            import rtde_control  # noqa: F401  (fail early, with a clear message)
+        except ImportError as error:
+            raise ConfigError("the 'ur' driver needs ur-rtde: pip install 'telepick[robot]'") from error
+        from .ur import URDriver
+
+        return URDriver(
+            settings=settings.ur,
+            model=RobotModel(tcp_offset_m=settings.tcp_offset_m),
+            limits=joint_limits(settings),
+            state_rate_hz=settings.state_rate_hz,
+            progress_rate_hz=settings.progress_rate_hz,
+        )
     if settings.driver != "sim":
-        raise ConfigError(f"robot driver {settings.driver!r} is not available yet (only 'sim')")
+        raise ConfigError(f"unknown robot driver {settings.driver!r} (sim or ur)")
     world_settings = settings.sim.world
     world = build_world(
         seed=world_settings.seed,
@@ -49,13 +79,7 @@ def create_driver(settings: RobotSettings, *, epoch_nanos: int | None = None) ->
         object_names=world_settings.object_names,
         layout=CellLayout(table_height_m=world_settings.table_height_m),
     )
-    limits = ur5e_limits(acceleration_rad_s2=settings.limits.acceleration_rad_s2)
-    limits = type(limits)(
-        limits.lower_rad,
-        limits.upper_rad,
-        limits.velocity_rad_s * settings.limits.velocity_fraction,
-        limits.acceleration_rad_s2,
-    )
+    limits = joint_limits(settings)
     return SimDriver(
         model=RobotModel(tcp_offset_m=settings.tcp_offset_m),
         world=world,
@@ -70,9 +94,19 @@ def create_driver(settings: RobotSettings, *, epoch_nanos: int | None = None) ->
 
 
 async def run(settings: Settings, bus: Bus, *, driver: RobotDriver | None = None) -> None:
-    """Serve the robot until cancelled (``driver`` replaces the configured one, for tests)."""
+    """Serve the robot until cancelled (``driver`` replaces the configured one, for tests).
+
+    The driver is wrapped in a :class:`Supervisor` unless it is one already.
+    """
     cell = settings.bus.cell
-    driver = driver or create_driver(settings)
+    inner = driver or create_driver(settings)
+    if isinstance(inner, Supervisor):
+        driver, inner = inner, inner.driver
+    else:
+        model = getattr(inner, "model", None) or RobotModel(tcp_offset_m=settings.tcp_offset_m)
+        rate = settings.ur.servo_rate_hz if settings.driver == "ur" else settings.sim.control_rate_hz
+        driver = Supervisor(inner, settings=settings.supervision, limits=joint_limits(settings), model=model, control_rate_hz=rate)
+    sim = inner if isinstance(inner, SimDriver) else None
     state_key, world_key = keys.robot_state(cell), keys.sim_world(cell)
     published_version = [-1]
 
@@ -82,15 +116,15 @@ async def run(settings: Settings, bus: Bus, *, driver: RobotDriver | None = None
 
     def on_state(state: JointState) -> None:
         bus.publish(state_key, state)
-        if isinstance(driver, SimDriver) and driver.world.version != published_version[0]:
-            publish_world(driver)  # a grasp or a release: tell the renderer at once
+        if sim is not None and sim.world.version != published_version[0]:
+            publish_world(sim)  # a grasp or a release: tell the renderer at once
 
     async def world_loop() -> None:
-        if not isinstance(driver, SimDriver):
+        if sim is None:
             return
         period = 1.0 / settings.world_rate_hz
         while True:
-            publish_world(driver)
+            publish_world(sim)
             await asyncio.sleep(period)
 
     async def execute(request: Request) -> AsyncIterator[ExecuteProgress]:
@@ -108,6 +142,10 @@ async def run(settings: Settings, bus: Bus, *, driver: RobotDriver | None = None
                 driver.stop(command.reason)
             except Exception:
                 log.exception("stop failed")
+
+    async def heartbeat_loop() -> None:
+        async for beat in bus.subscribe(keys.robot_heartbeat(cell), Health):
+            driver.beat(beat.service)
 
     tasks: set[asyncio.Task] = set()
 
@@ -127,6 +165,7 @@ async def run(settings: Settings, bus: Bus, *, driver: RobotDriver | None = None
             group.create_task(world_loop())
             group.create_task(stop_loop())
             group.create_task(gripper_loop())
+            group.create_task(heartbeat_loop())
     finally:
         for token in tokens:
             with contextlib.suppress(Exception):
