@@ -15,6 +15,8 @@ __all__ = [
     "capture_rgbd",
     "detector_detections",
     "detector_initialize",
+    "detector_share",
+    "detector_worker",
     "fusion_cloud",
     "fusion_frame",
     "fusion_mesh",
@@ -93,6 +95,16 @@ def detector_detections(cell: str) -> str:
 
 def detector_initialize(cell: str) -> str:
     return key(cell, "detector", "initialize")
+
+
+def detector_worker(cell: str, instance: str = "*") -> str:
+    """Liveliness of a detector instance that takes shares of a request (``*``: all)."""
+    return key(cell, "detector", "worker", instance)
+
+
+def detector_share(cell: str, instance: str) -> str:
+    """The queryable of one detector instance's share of a request."""
+    return key(cell, "detector", "share", instance)
 
 
 # objectdb

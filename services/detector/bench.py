@@ -2,8 +2,8 @@
 
 Scenes come from :mod:`telepick.detector.scenes` (single views and fused scans, seeds 0..N-1,
 3-8 objects, camera elevation varied for occlusion). A detection is correct when its MSSD (the
-largest distance any model vertex moves between the estimated and the true pose; symmetries are
-not folded in yet, so a symmetric part posed by a symmetry counts as wrong) is below 0.1 x the
+largest distance any model vertex moves between the estimated and the true pose, least over the
+model's symmetries, found by self-registration: :func:`symmetries`) is below 0.1 x the
 object's diameter. Printed: recall, precision, mean translation/rotation error of the correct
 ones and time per scene for both methods, the paper's Table 1 in form (keypoints on model and
 scene, ISS vs Harris-3D), and with ``--instances N`` the time of a 10-template request shared by
@@ -26,14 +26,68 @@ from .keypoints import iss_keypoints
 from .scenes import TwinScene, make_scene
 from .surface import downsample
 
-__all__ = ["baseline_detect", "mssd", "run_bench", "score"]
+__all__ = ["baseline_detect", "mssd", "run_bench", "score", "symmetries"]
 
 
-def mssd(vertices: np.ndarray, estimate: np.ndarray, truth: np.ndarray) -> float:
-    """Largest distance a model vertex moves between two poses (no symmetries folded in)."""
+def symmetries(vertices: np.ndarray, triangles: np.ndarray | None = None, *, tolerance: float = 0.015,
+               step_deg: float = 10.0) -> np.ndarray:
+    """Discrete symmetry set ``(S, 4, 4)`` of a model, by self-registration (identity first).
+
+    Candidates are turns about each principal axis through the centroid (every ``step_deg``),
+    alone and after a half turn about another principal axis; a candidate is a symmetry when
+    every surface sample it moves lands within ``tolerance`` x the diameter of the surface
+    (a continuous symmetry comes out as its ``step_deg`` discretisation, as BOP does it).
+    """
+    from scipy.spatial import cKDTree
+
+    if triangles is not None:
+        from telepick.objectdb.files import sample_surface
+
+        points = sample_surface(vertices, triangles, count=6000, seed=7)[0]
+    else:
+        points = np.asarray(vertices, dtype=np.float64)
+    centre = points.mean(axis=0)
+    local = points - centre
+    _, axes = np.linalg.eigh(local.T @ local)
+    diameter = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+    tree = cKDTree(local)
+    probe = local[np.random.default_rng(0).permutation(len(local))[:1500]]
+
+    def about(axis: np.ndarray, angle: float) -> np.ndarray:
+        k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+        return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+
+    candidates = [about(axes[:, i], np.radians(a)) for i in range(3) for a in np.arange(step_deg, 360, step_deg)]
+    flips = [about(axes[:, j], np.pi) for j in range(3)]
+    candidates += [r @ f for f in flips for r in candidates[:]] + flips
+    found = [np.eye(3)]
+    for rotation in candidates:
+        d, _ = tree.query(probe @ rotation.T, distance_upper_bound=tolerance * diameter * 2)
+        if np.quantile(np.minimum(d, 1.0), 0.98) < tolerance * diameter and not any(np.allclose(rotation, f, atol=1e-3) for f in found):
+            found.append(rotation)
+    out = np.tile(np.eye(4), (len(found), 1, 1))
+    for i, rotation in enumerate(found):
+        out[i, :3, :3] = rotation
+        out[i, :3, 3] = centre - rotation @ centre
+    return out
+
+
+def mssd(vertices: np.ndarray, estimate: np.ndarray, truth: np.ndarray, syms: np.ndarray | None = None) -> float:
+    """BOP's MSSD: the largest vertex displacement between the poses, least over symmetries."""
     a = vertices @ estimate[:3, :3].T + estimate[:3, 3]
-    b = vertices @ truth[:3, :3].T + truth[:3, 3]
-    return float(np.max(np.linalg.norm(a - b, axis=1)))
+    best = np.inf
+    for s in np.eye(4)[None] if syms is None else syms:
+        t = truth @ s
+        b = vertices @ t[:3, :3].T + t[:3, 3]
+        best = min(best, float(np.max(np.linalg.norm(a - b, axis=1))))
+    return best
+
+
+def _closest_symmetric(estimate: np.ndarray, truth: np.ndarray, vertices: np.ndarray, syms: np.ndarray | None) -> np.ndarray:
+    """The symmetric equivalent of ``truth`` nearest ``estimate`` (for the pose errors)."""
+    if syms is None:
+        return truth
+    return min((truth @ s for s in syms), key=lambda t: mssd(vertices, estimate, t))
 
 
 def _errors(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
@@ -42,8 +96,10 @@ def _errors(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
     return translation, float(np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1))))
 
 
-def score(scene: TwinScene, detections: list[tuple[str, np.ndarray]], meshes: dict[str, np.ndarray]) -> dict:
-    """Greedy one-to-one matching of detections to truth by MSSD < 0.1 diameter."""
+def score(scene: TwinScene, detections: list[tuple[str, np.ndarray]], meshes: dict[str, np.ndarray],
+          syms: dict[str, np.ndarray] | None = None) -> dict:
+    """Greedy one-to-one matching of detections to truth by (symmetry-aware) MSSD < 0.1 diameter."""
+    syms = syms or {}
     used: set[int] = set()
     correct, errors = 0, []
     for name, pose in detections:
@@ -52,13 +108,14 @@ def score(scene: TwinScene, detections: list[tuple[str, np.ndarray]], meshes: di
         best, best_i = np.inf, -1
         for i, obj in enumerate(scene.objects):
             if obj.name == name and i not in used:
-                d = mssd(vertices, pose, obj.world_from_object)
+                d = mssd(vertices, pose, obj.world_from_object, syms.get(name))
                 if d < best:
                     best, best_i = d, i
         if best_i >= 0 and best < 0.1 * diameter:
             used.add(best_i)
             correct += 1
-            errors.append(_errors(pose, scene.objects[best_i].world_from_object))
+            truth = _closest_symmetric(pose, scene.objects[best_i].world_from_object, vertices, syms.get(name))
+            errors.append(_errors(pose, truth))
     return {"truth": len(scene.objects), "detections": len(detections), "correct": correct, "errors": errors}
 
 
@@ -129,6 +186,7 @@ def _detect_share(args: tuple) -> int:
 def run_bench(*, as_json: bool = False, scenes: int = 4, instances: int = 1, baseline: bool = True) -> int:
     catalogue = object_catalogue()
     meshes = {name: read_mesh(asset_path(path))[0] for name, path in catalogue.items()}
+    syms = {name: symmetries(*read_mesh(asset_path(path))) for name, path in catalogue.items()}
     rows: dict[str, dict] = {}
     table1: list[dict] = []
     detector = Detector()
@@ -144,12 +202,12 @@ def run_bench(*, as_json: bool = False, scenes: int = 4, instances: int = 1, bas
             prepared = detector.prepare_scene(scene.points, colours=scene.colours, normals=scene.normals)
             found = detector.detect(prepared, [prepared_all[n] for n in names])
             ours_s = time.perf_counter() - start
-            result = score(scene, [(f.name, f.scene_from_model) for f in found], meshes)
+            result = score(scene, [(f.name, f.scene_from_model) for f in found], meshes, syms)
             _add(rows, f"ours/{kind}", result, ours_s, len(scene.points))
             if baseline:
                 start = time.perf_counter()
                 base = baseline_detect(scene, {n: all_templates[n] for n in names})
-                _add(rows, f"fpfh_ransac_icp/{kind}", score(scene, base, meshes), time.perf_counter() - start, len(scene.points))
+                _add(rows, f"fpfh_ransac_icp/{kind}", score(scene, base, meshes, syms), time.perf_counter() - start, len(scene.points))
             if seed == 0:
                 down = downsample(scene.points, detector.config.voxel_m)
                 name = names[0]

@@ -1,8 +1,8 @@
 """Settings of the detector (every default lives here; env: ``TELEPICK_DETECTOR_*``).
 
 Defaults are the paper's where it gives them (colour SHOT, squared descriptor distance < 0.45)
-and otherwise tuned on the twin's T-LESS parts (4-12 cm): a 4 mm working voxel, 3 cm descriptor
-support, 1 cm Hough bins.
+and otherwise tuned on the twin's T-LESS parts (7-15 cm across) seen by its noisy stereo
+sensor: a 4 mm working voxel, supports and Hough bins relative to each template's diameter.
 """
 
 from __future__ import annotations
@@ -21,7 +21,11 @@ class _Section(BaseModel):
 
 
 class DetectionConfig(_Section):
-    """Every parameter of the detection pipeline, in metres where it is a length."""
+    """Every parameter of the detection pipeline, in metres where it is a length.
+
+    ``*_factor`` lengths are relative to the template's diameter, so one setting suits parts
+    of any size (each template gets its own radii, rounded to ``radius_step_m``).
+    """
 
     voxel_m: float = Field(default=0.004, gt=0, description="Working resolution of scene and templates")
     normal_radius_m: float = Field(default=0.012, gt=0)
@@ -29,27 +33,54 @@ class DetectionConfig(_Section):
     remove_plane: bool = Field(default=True, description="Drop the scene's largest plane (the table) first")
     plane_distance_m: float = Field(default=0.005, gt=0, description="Plane inlier distance")
     min_plane_fraction: float = Field(default=0.2, ge=0, le=1, description="Smaller planes are kept")
+    max_planes: int = Field(default=3, ge=1, description="Support planes removed (later ones parallel to the first)")
+    later_plane_fraction: float = Field(default=0.02, ge=0, le=1, description="Of the scene, for planes after the first")
+    # Keypoints.
     harris_radius_m: float = Field(default=0.012, gt=0, description="Neighbourhood of the normals' covariance")
-    harris_nms_radius_m: float = Field(default=0.005, gt=0, description="Non-maximum suppression radius")
-    template_nms_radius_m: float = Field(
-        default=0.0, ge=0, description="Template keypoints' suppression radius (0: every point above the threshold)"
+    harris_nms_radius_m: float = Field(default=0.01, gt=0, description="Non-maximum suppression radius")
+    harris_threshold: float = Field(default=0.01, ge=0, description="On det(mean n n^T); a cube corner has 1/27")
+    scene_spacing_m: float = Field(
+        default=0.008, ge=0, description="Scene descriptors also on a uniform grid this fine (0: Harris-3D only)"
     )
-    template_threshold: float = Field(default=0.002, ge=0, description="Harris threshold on templates")
-    harris_threshold: float = Field(default=0.002, ge=0, description="On det(mean n n^T); a cube corner has 1/27")
-    descriptor_radius_m: float = Field(default=0.03, gt=0, description="SHOT support radius (and its frame's)")
-    descriptor_max_neighbours: int = Field(default=160, ge=0, description="0: all in the radius")
-    colour: bool = Field(default=True, description="Colour SHOT (1344) where template and scene have colours")
+    template_spacing_m: float = Field(
+        default=0.0, ge=0, description="Template descriptors on a grid this fine (0: at every working point)"
+    )
+    # Descriptors.
+    descriptor_radius_factor: float = Field(default=0.2, gt=0, description="SHOT support, x diameter")
+    frame_radius_factor: float = Field(default=0.2, gt=0, description="Frame (LRF) support, x diameter")
+    radius_step_m: float = Field(default=0.01, gt=0, description="Radii are rounded to this (shared scene work)")
+    min_radius_m: float = Field(default=0.02, gt=0)
+    descriptor_max_neighbours: int = Field(default=0, ge=0, description="0: all in the radius")
+    facing_cos: float | None = Field(
+        default=0.0, ge=-1, le=1, description="Supports leave out normals turned further from the keypoint's (None: keep all)"
+    )
+    azimuth_invariant: bool = Field(default=True, description="Descriptors independent of the frame's x axis")
+    colour: bool = Field(default=True, description="Colour SHOT where template and scene have colours")
+    # Correspondences.
     max_squared_distance: float = Field(default=0.45, gt=0, le=4, description="Correspondence threshold")
-    hough_bin_m: float = Field(default=0.015, gt=0, description="Radius of a Hough peak")
-    min_votes: int = Field(default=4, ge=1, description="Fewer votes are no instance")
-    max_clusters: int = Field(default=12, ge=1, description="Hough peaks tried per template")
-    pose_inlier_m: float = Field(default=0.01, gt=0, description="A correspondence agrees with a pose within this")
+    match_k: int = Field(default=5, ge=1, description="Nearest template descriptors per scene descriptor")
+    match_ratio: float = Field(default=0.5, ge=0, description="Kept within (1 + ratio) x the best squared distance")
+    # Hough voting and poses.
+    rotation_steps: int = Field(default=24, ge=1, description="Turns about the normal tried per correspondence")
+    hough_bin_factor: float = Field(default=0.08, gt=0, description="Hough bin edge, x diameter")
+    min_votes: int = Field(default=5, ge=1, description="Fewer correspondences in a peak are no instance")
+    max_clusters: int = Field(default=6, ge=1, description="Hough peaks tried per template")
+    max_hypotheses: int = Field(default=600, ge=1, description="Pose candidates per peak (sub-sampled)")
+    max_checks: int = Field(default=400, ge=1, description="Correspondences a candidate is checked against")
+    pose_inlier_factor: float = Field(default=0.1, gt=0, description="Correspondence agreement, x diameter")
+    poses_per_cluster: int = Field(default=4, ge=1, description="Distinct consensus poses kept per peak")
+    refine_per_cluster: int = Field(default=2, ge=1, description="Best-supported poses refined per peak")
+    min_coarse_fitness: float = Field(default=0.08, ge=0, le=1, description="Unrefined support needed to refine")
+    coarse_ratio: float = Field(default=0.6, ge=0, le=1, description="Refined only within this of the best support")
+    # Refinement.
     crop_margin_m: float = Field(default=0.015, ge=0, description="The instance's box is enlarged by this for ICP")
-    icp_voxels_m: list[float] = Field(default=[0.004, 0.002], min_length=1, description="LM-ICP scales, coarse first")
-    icp_iterations: list[int] = Field(default=[25, 25], min_length=1)
+    icp_voxels_m: list[float] = Field(default=[0.008, 0.004, 0.002], min_length=1, description="LM-ICP scales")
+    icp_iterations: list[int] = Field(default=[10, 10, 10], min_length=1)
+    refine_voxel_m: float = Field(default=0.002, gt=0, description="The scene kept for refinement")
+    # Verification.
     inlier_m: float = Field(default=0.004, gt=0, description="A model point is supported within this")
     normal_agreement: float = Field(default=0.7, ge=-1, le=1, description="Least cos between supporting normals")
-    min_fitness: float = Field(default=0.12, ge=0, le=1, description="Least share of the model supported")
+    min_fitness: float = Field(default=0.15, ge=0, le=1, description="Least share of the model supported")
     min_inliers: int = Field(default=40, ge=1, description="Least supported model points")
     max_violation: float = Field(default=0.2, ge=0, le=1, description="Most scene points inside the model, per inlier")
     max_rmse_m: float = Field(default=0.003, gt=0, description="Most inlier RMSE after refinement")

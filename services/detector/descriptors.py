@@ -22,6 +22,7 @@ from .keypoints import radius_neighbours
 
 __all__ = [
     "COLOUR_BINS",
+    "azimuth_invariant",
     "SHAPE_BINS",
     "SHOT_COLOUR_LENGTH",
     "SHOT_LENGTH",
@@ -55,14 +56,47 @@ def local_reference_frames(
     radius_m: float,
     tree: cKDTree | None = None,
     max_neighbours: int = 0,
+    normals: np.ndarray | None = None,
+    keypoint_normals: np.ndarray | None = None,
+    min_normal_cos: float | None = None,
 ) -> np.ndarray:
-    """(K, 3, 3) frames, rows ``x, y, z`` in the points' frame (so ``local = L @ (q - p)``)."""
+    """(K, 3, 3) frames, rows ``x, y, z`` in the points' frame (so ``local = L @ (q - p)``).
+
+    With ``normals`` and ``keypoint_normals``, ``z`` takes the keypoint normal's side (signed
+    normals are more repeatable than a majority vote on a nearly flat patch), and with
+    ``min_normal_cos`` neighbours whose normal turns away from the keypoint's by more than that
+    are left out of the support: a sensor never sees a surface and its back together, so a
+    template's support then matches what a view of it shows.
+    """
     tree = tree or cKDTree(points)
     owner, index = radius_neighbours(tree, keypoints, radius_m, max_neighbours=max_neighbours)
-    return _frames(points, keypoints, owner, index, radius_m)
+    owner, index = _facing(owner, index, normals, keypoint_normals, min_normal_cos)
+    return _frames(points, keypoints, owner, index, radius_m, normals_z=keypoint_normals)
 
 
-def _frames(points: np.ndarray, keypoints: np.ndarray, owner: np.ndarray, index: np.ndarray, radius_m: float) -> np.ndarray:
+def _facing(
+    owner: np.ndarray,
+    index: np.ndarray,
+    normals: np.ndarray | None,
+    keypoint_normals: np.ndarray | None,
+    min_normal_cos: float | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Drop the neighbours whose normal faces away from their keypoint's (see above)."""
+    if min_normal_cos is None or normals is None or keypoint_normals is None:
+        return owner, index
+    keep = np.einsum("ij,ij->i", normals[index], keypoint_normals[owner]) >= min_normal_cos
+    return owner[keep], index[keep]
+
+
+def _frames(
+    points: np.ndarray,
+    keypoints: np.ndarray,
+    owner: np.ndarray,
+    index: np.ndarray,
+    radius_m: float,
+    *,
+    normals_z: np.ndarray | None = None,
+) -> np.ndarray:
     k = len(keypoints)
     d = points[index] - keypoints[owner]
     w = np.maximum(radius_m - np.linalg.norm(d, axis=1), 0.0)
@@ -72,12 +106,14 @@ def _frames(points: np.ndarray, keypoints: np.ndarray, owner: np.ndarray, index:
         for b in range(a, 3):
             cov[:, a, b] = cov[:, b, a] = np.bincount(owner, w * d[:, a] * d[:, b], minlength=k) / total
     _, vectors = np.linalg.eigh(cov)  # ascending eigenvalues, vectors in columns
-    x, z = vectors[:, :, 2], vectors[:, :, 0]
+    x, z = vectors[:, :, 2].copy(), vectors[:, :, 0].copy()
     counts = np.bincount(owner, minlength=k)
     for axis in (x, z):
         positive = np.bincount(owner, (np.einsum("ij,ij->i", d, axis[owner]) >= 0).astype(np.float64), minlength=k)
         flip = positive < counts - positive
         axis[flip] *= -1.0
+    if normals_z is not None:
+        z *= np.where(np.einsum("ij,ij->i", z, normals_z) < 0, -1.0, 1.0)[:, None]
     y = np.cross(z, x)
     return np.stack([x, y, z], axis=1)
 
@@ -105,17 +141,31 @@ def shot_descriptors(
     frames: np.ndarray | None = None,
     tree: cKDTree | None = None,
     max_neighbours: int = 0,
+    frame_radius_m: float | None = None,
+    keypoint_normals: np.ndarray | None = None,
+    min_normal_cos: float | None = None,
     chunk: int = 400_000,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(descriptors, frames)``: (K, 1344) colour SHOT with ``lab`` colours, else (K, 352) SHOT.
 
     ``keypoint_lab`` is each keypoint's own colour (default: its nearest point's).
+    ``frame_radius_m`` (default ``radius_m``) is the frame's support: larger than the
+    descriptor's, it makes the frame far steadier under keypoint shifts and noise. With
+    ``keypoint_normals`` and ``min_normal_cos`` the supports leave out surfaces facing away
+    (see :func:`local_reference_frames`).
     """
     tree = tree or cKDTree(points)
     k = len(keypoints)
     owner, index = radius_neighbours(tree, keypoints, radius_m, max_neighbours=max_neighbours)
+    owner, index = _facing(owner, index, normals, keypoint_normals, min_normal_cos)
     if frames is None:
-        frames = _frames(points, keypoints, owner, index, radius_m)
+        if frame_radius_m is None or frame_radius_m == radius_m:
+            frames = _frames(points, keypoints, owner, index, radius_m, normals_z=keypoint_normals)
+        else:
+            frames = local_reference_frames(
+                points, keypoints, radius_m=frame_radius_m, tree=tree, max_neighbours=max_neighbours,
+                normals=normals, keypoint_normals=keypoint_normals, min_normal_cos=min_normal_cos,
+            )  # fmt: skip
     colour = lab is not None
     if colour and keypoint_lab is None:
         _, nearest = tree.query(keypoints, workers=-1)
@@ -166,3 +216,21 @@ def shape_part(descriptors: np.ndarray) -> np.ndarray:
     shape = np.array(descriptors[:, :SHOT_LENGTH], dtype=np.float32)
     norm = np.linalg.norm(shape, axis=1, keepdims=True)
     return shape / np.where(norm > 0, norm, 1.0)
+
+
+def azimuth_invariant(descriptors: np.ndarray) -> np.ndarray:
+    """SHOT (or colour SHOT) made independent of the frame's ``x`` axis, unit length again.
+
+    The ``x`` axis of a SHOT frame is the weak part of it on noisy, nearly symmetric patches
+    (it flips or wanders by tens of degrees), and it only decides where the 8 azimuth sectors
+    start. Replacing each ring of 8 sectors by the magnitudes of its discrete Fourier transform
+    (5 values) keeps how the histograms vary around ``z`` but not where that variation starts,
+    so a turned ``x`` no longer changes the descriptor. (K, 1344) -> (K, 840), (K, 352) -> (K, 220).
+    """
+    k = len(descriptors)
+    parts = [descriptors[:, :SHOT_LENGTH].reshape(k, AZIMUTH, ELEVATION, RADIAL, SHAPE_BINS)]
+    if descriptors.shape[1] == SHOT_COLOUR_LENGTH:
+        parts.append(descriptors[:, SHOT_LENGTH:].reshape(k, AZIMUTH, ELEVATION, RADIAL, COLOUR_BINS))
+    out = np.concatenate([np.abs(np.fft.rfft(p, axis=1)).reshape(k, -1) for p in parts], axis=1)
+    norm = np.linalg.norm(out, axis=1, keepdims=True)
+    return (out / np.where(norm > 0, norm, 1.0)).astype(np.float32)

@@ -4,9 +4,15 @@
 Hough offsets, a small cloud for refinement and checks) and ``Detector.prepare_scene`` once per
 scene; ``Detector.detect`` then runs, for each template::
 
-    correspondences  nearest template descriptor of each scene keypoint, squared distance < 0.45
-    Hough voting     votes for the reference point in the keypoints' local frames -> clusters
-    pose             per cluster, the frame/Kabsch hypothesis most correspondences agree with
+    keypoints        Harris-3D plus a uniform grid in the scene; every working point of a template
+    descriptors      SHOT / colour SHOT with supports sized to the template (x its diameter),
+                     leaving out surfaces facing away, made independent of the frame's x axis
+    correspondences  the k nearest template descriptors of each scene descriptor within the
+                     squared-distance threshold (0.45) and a ratio of the best
+    Hough voting     each correspondence's oriented points, swept about the normal, vote for the
+                     template's reference point in a grid with bins sized to the template
+    pose             per peak, the distinct poses most of its correspondences agree with
+                     (Kabsch-refitted), ranked by how much of the model the scene supports
     refinement       fusion's LM-ICP on the scene points inside the instance's enlarged box
     verification     enough of the model supported, tight fit, no scene points inside the model
 
@@ -26,12 +32,21 @@ from telepick.fusion.register import ColouredICP, Scale
 from telepick.objectdb.segment import fit_plane_ransac
 
 from .config import DetectionConfig
-from .descriptors import rgb_to_lab, shape_part, shot_descriptors
-from .grouping import hough_clusters, match_descriptors, pose_of_cluster
+from .descriptors import azimuth_invariant, rgb_to_lab, shape_part, shot_descriptors
+from .grouping import consensus_poses, grid_peaks, match_knn, normal_pose_votes
 from .keypoints import harris3d
 from .surface import downsample, surface_normals
 
-__all__ = ["Detector", "Found", "PreparedScene", "PreparedTemplate"]
+__all__ = ["Detector", "Found", "PreparedScene", "PreparedTemplate", "grid_subsample"]
+
+
+def grid_subsample(points: np.ndarray, spacing_m: float) -> np.ndarray:
+    """Indices of one point per occupied cell of a ``spacing_m`` grid (the first one)."""
+    if spacing_m <= 0 or len(points) == 0:
+        return np.arange(len(points))
+    cells = np.floor(points / spacing_m).astype(np.int64)
+    _, first = np.unique(cells, axis=0, return_index=True)
+    return np.sort(first)
 
 
 @dataclass(frozen=True)
@@ -43,29 +58,32 @@ class PreparedTemplate:
     normals: np.ndarray
     colours: np.ndarray | None
     keypoints: np.ndarray  # (K, 3)
+    keypoint_normals: np.ndarray  # (K, 3)
     frames: np.ndarray  # (K, 3, 3)
-    descriptors: np.ndarray  # (K, 1344) or (K, 352)
-    offsets: np.ndarray  # (K, 3): the reference point in each keypoint's frame
-    reference: np.ndarray  # (3,)
+    descriptors: np.ndarray  # raw (K, 1344) or (K, 352)
+    reference: np.ndarray  # (3,) the point the Hough votes are for (the centroid)
     bbox_min: np.ndarray
     bbox_max: np.ndarray
     diameter_m: float
+    radius_m: float  # descriptor support
+    frame_radius_m: float
     tree: cKDTree = field(repr=False)
+    sparse: np.ndarray = field(repr=False)  # indices of a few hundred points, for quick checks
 
 
 @dataclass(frozen=True)
 class PreparedScene:
-    """A scene down-sampled, with normals, keypoints and their descriptors."""
+    """A scene down-sampled, with normals and keypoints; descriptors made on demand per radius."""
 
     points: np.ndarray
     normals: np.ndarray
     colours: np.ndarray | None
     tree: cKDTree = field(repr=False)
     keypoints: np.ndarray  # indices into points
-    frames: np.ndarray
-    descriptors: np.ndarray  # colour SHOT when the scene has colours, else SHOT
-    raw: Cloud = field(repr=False)  # the full-resolution scene, for refinement
+    raw: Cloud = field(repr=False)  # the scene at the refinement resolution, table left out
     oriented: bool = True  # normals' signs known (given, or towards a viewpoint), not guessed
+    harris: int = 0  # how many keypoints are Harris-3D's
+    cache: dict = field(default_factory=dict, repr=False, compare=False)
 
 
 @dataclass(frozen=True)
@@ -96,7 +114,7 @@ class Detector:
             adaptive_sigma=False,
             correspondence_factor=1.5,
             kernel_factor=0.5,
-            max_source_points=4000,
+            max_source_points=1500,
         )
 
     # Public interface -----------------------------------------------------------------------
@@ -107,8 +125,13 @@ class Detector:
         *,
         normals: np.ndarray | None = None,
         colours: np.ndarray | None = None,
+        describe: bool = True,
     ) -> PreparedTemplate:
-        """Keypoints, frames and descriptors of a template cloud (its own frame)."""
+        """Keypoints, frames and descriptors of a template cloud (its own frame).
+
+        ``describe=False`` skips keypoints and descriptors: enough to verify a pose (scale-out
+        re-checks its peers' instances that way), a fraction of the cost.
+        """
         c = self.config
         cloud = downsample(points, c.voxel_m, colours=colours, normals=normals)
         tree = cKDTree(cloud.points)
@@ -118,29 +141,22 @@ class Detector:
         reference = cloud.normals if cloud.normals is not None else cloud.points - centre
         flip = np.einsum("ij,ij->i", normals_, reference) < 0
         normals_[flip] *= -1
-        # Templates keep (nearly) every corner-like point: a scene keypoint then always has
-        # a template keypoint where it lies, whatever suppression picked in the scene.
-        keypoints, frames, descriptors = self._describe(
-            cloud.points, normals_, cloud.colours, tree,
-            nms_radius_m=c.template_nms_radius_m, threshold=c.template_threshold,
-        )  # fmt: skip
-        offsets = np.einsum("kij,kj->ki", frames, centre - cloud.points[keypoints])
         extent = cloud.points.max(axis=0) - cloud.points.min(axis=0)
+        diameter = float(np.linalg.norm(extent))
+        radius, frame_radius = self._radii(diameter)
+        # Descriptors everywhere (a scene keypoint then always has a template one close by).
+        keypoints = grid_subsample(cloud.points, c.template_spacing_m) if describe else np.zeros(0, np.int64)
+        lab = rgb_to_lab(cloud.colours) if (cloud.colours is not None and c.colour) else None
+        if describe:
+            descriptors, frames = self._shot(cloud.points, normals_, lab, tree, keypoints, radius, frame_radius)
+        else:
+            descriptors, frames = np.zeros((0, 352), np.float32), np.zeros((0, 3, 3))
+        sparse = np.random.default_rng(0).permutation(len(cloud.points))[:400]
         return PreparedTemplate(
-            name,
-            cloud.points,
-            normals_,
-            cloud.colours,
-            cloud.points[keypoints],
-            frames,
-            descriptors,
-            offsets,
-            centre,
-            cloud.points.min(axis=0),
-            cloud.points.max(axis=0),
-            float(np.linalg.norm(extent)),
-            tree,
-        )
+            name, cloud.points, normals_, cloud.colours, cloud.points[keypoints], normals_[keypoints], frames,
+            descriptors, centre, cloud.points.min(axis=0), cloud.points.max(axis=0), diameter, radius,
+            frame_radius, tree, np.sort(sparse),
+        )  # fmt: skip
 
     def prepare_scene(
         self,
@@ -150,15 +166,45 @@ class Detector:
         normals: np.ndarray | None = None,
         viewpoint: np.ndarray | None = None,
     ) -> PreparedScene:
-        """Down-sample, orient normals, find keypoints and describe them."""
+        """Down-sample, drop the table, orient normals, find keypoints (Harris-3D and a grid)."""
         c = self.config
-        raw = Cloud(np.asarray(points, dtype=np.float64), None if colours is None else np.asarray(colours, np.uint8), None)
+        points = np.asarray(points, dtype=np.float64)
+        colours = None if colours is None else np.asarray(colours, np.uint8)
+        raw = downsample(points, c.refine_voxel_m, colours=colours)
         cloud = downsample(points, c.voxel_m, colours=colours, normals=normals)
         if c.remove_plane and len(cloud) >= 3:
             # The table (or floor) holds no object and most of the points: leave it out.
-            found = fit_plane_ransac(cloud.points, distance_m=c.plane_distance_m)
-            if found is not None and found[1].mean() >= c.min_plane_fraction:
-                cloud = cloud.select(~found[1])
+            # Then parallel planes (a mat, a tray, a shelf) that hold a good part of it too.
+            total, first = len(cloud), None
+            for _ in range(c.max_planes):
+                found = fit_plane_ransac(cloud.points, distance_m=c.plane_distance_m)
+                if found is None or len(cloud) < 3:
+                    break
+                plane, inliers = found
+                share = inliers.sum() / total
+                if first is None and share < c.min_plane_fraction:
+                    break
+                if first is not None and (
+                    share < c.later_plane_fraction
+                    or abs(plane[:3] @ first[:3]) < 0.98
+                    # Only the support's own noisy layers, never a part's top face.
+                    or np.abs(cloud.points[inliers] @ first[:3] + first[3]).mean() > 3 * c.plane_distance_m
+                ):
+                    break
+                if inliers.all():
+                    break
+                if first is None:
+                    # Turned towards what stands on it; everything below it goes too.
+                    signed = cloud.points @ plane[:3] + plane[3]
+                    if np.count_nonzero(signed[~inliers] < 0) > np.count_nonzero(signed[~inliers] > 0):
+                        plane = -plane
+                    first = plane
+                    keep = cloud.points @ plane[:3] + plane[3] > c.plane_distance_m
+                    keep_raw = raw.points @ plane[:3] + plane[3] > c.plane_distance_m
+                else:
+                    keep = ~inliers
+                    keep_raw = np.abs(raw.points @ plane[:3] + plane[3]) > c.plane_distance_m
+                cloud, raw = cloud.select(keep), raw.select(keep_raw)
         tree = cKDTree(cloud.points)
         # Normals at the working resolution; given normals (or the viewpoint) only sign them.
         normals_ = surface_normals(
@@ -168,49 +214,87 @@ class Detector:
         if cloud.normals is not None:
             flip = np.einsum("ij,ij->i", normals_, cloud.normals) < 0
             normals_[flip] *= -1
-        keypoints, frames, descriptors = self._describe(cloud.points, normals_, cloud.colours, tree)
+        harris = harris3d(
+            cloud.points, normals_, radius_m=c.harris_radius_m, nms_radius_m=c.harris_nms_radius_m,
+            threshold=c.harris_threshold, tree=tree,
+        )  # fmt: skip
+        grid = grid_subsample(cloud.points, c.scene_spacing_m) if c.scene_spacing_m > 0 else np.zeros(0, np.int64)
+        keypoints = np.r_[harris, np.setdiff1d(grid, harris)].astype(np.int64)
         oriented = normals is not None or viewpoint is not None
-        return PreparedScene(cloud.points, normals_, cloud.colours, tree, keypoints, frames, descriptors, raw, oriented)
+        return PreparedScene(
+            cloud.points, normals_, cloud.colours, tree, keypoints, raw, oriented, len(harris)
+        )
 
     def detect(self, scene: PreparedScene, templates: list[PreparedTemplate]) -> list[Found]:
         """Every verified instance of the templates in the scene, best first."""
-        candidates: list[Found] = []
+        return self.resolve(self.candidates(scene, templates))
+
+    def candidates(self, scene: PreparedScene, templates: list[PreparedTemplate]) -> list[Found]:
+        """Each template's verified instances, in template order, before conflicts between
+        templates are resolved (a scale-out share: ``resolve`` of the shares' concatenation in
+        the request's template order equals :meth:`detect`)."""
+        out: list[Found] = []
         for template in templates:
-            candidates.extend(self.detect_template(scene, template))
-        return self.resolve(candidates)
+            out.extend(self.detect_template(scene, template))
+        return out
+
+    def verify_pose(self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray) -> Found | None:
+        """The instance a refined pose makes (what :meth:`detect_template` reports for it)."""
+        return self._verify(scene, template, np.asarray(pose, dtype=np.float64))
 
     def detect_template(self, scene: PreparedScene, template: PreparedTemplate) -> list[Found]:
         """Verified instances of one template (before conflicts with other templates)."""
         c = self.config
         scene_desc, template_desc = self._comparable(scene, template)
         # Correspondences.
-        s_idx, t_idx, _ = match_descriptors(scene_desc, template_desc, max_squared_distance=c.max_squared_distance)
+        s_idx, t_idx, _ = match_knn(
+            scene_desc, template_desc, k=c.match_k, max_squared_distance=c.max_squared_distance, ratio=c.match_ratio
+        )
         if len(s_idx) < c.min_votes:
             return []
-        s_points = scene.points[scene.keypoints[s_idx]]
-        s_frames = scene.frames[s_idx]
-        # Hough voting for the reference point.
-        clusters = hough_clusters(
-            s_points, s_frames, template.offsets[t_idx], bin_m=c.hough_bin_m, min_votes=c.min_votes, max_clusters=c.max_clusters
+        at = scene.keypoints[s_idx]
+        s_points, s_normals = scene.points[at], scene.normals[at]
+        t_points, t_normals = template.keypoints[t_idx], template.keypoint_normals[t_idx]
+        # Hough voting for the reference point (the frames' x swept about their normal).
+        poses, votes = normal_pose_votes(
+            s_points, s_normals, t_points, t_normals, template.reference, steps=c.rotation_steps
         )
+        owners = np.repeat(np.arange(len(s_idx)), c.rotation_steps)
+        peaks = grid_peaks(
+            votes, owners, bin_m=c.hough_bin_factor * template.diameter_m, min_votes=c.min_votes,
+            max_peaks=c.max_clusters,
+        )  # fmt: skip
+        inlier = c.pose_inlier_factor * template.diameter_m
+        rng = np.random.default_rng(0)
         found: list[Found] = []
-        for number, cluster in enumerate(clusters):
-            m = cluster.members
-            # Pose per cluster.
-            pose, agree = pose_of_cluster(
-                s_points[m], s_frames[m], template.keypoints[t_idx[m]], template.frames[t_idx[m]],
-                inlier_m=c.pose_inlier_m, seed=number,
-            )  # fmt: skip
-            if agree.sum() < min(3, c.min_votes):
-                continue
-            # A cheap look before refining: does the pose put the model near scene points at all?
-            if self._support(scene, template, pose, 3 * c.inlier_m)[0] < 0.5 * c.min_fitness:
-                continue
-            # Refinement and verification.
-            pose = self._refine(scene, template, pose)
-            instance = self._verify(scene, template, pose)
-            if instance is not None:
-                found.append(instance)
+        best_coarse = 0.0
+        for members in peaks:
+            corr = np.unique(owners[members])
+            if len(members) > c.max_hypotheses:
+                members = rng.choice(members, c.max_hypotheses, replace=False)
+            if len(corr) > c.max_checks:
+                corr = rng.choice(corr, c.max_checks, replace=False)
+            # Pose per peak: the distinct poses most of its correspondences agree with.
+            candidates = consensus_poses(
+                poses[members], s_points[corr], t_points[corr], inlier_m=inlier, count=c.poses_per_cluster
+            )
+            # Ranked by how much of the model the scene supports (cheap, on a few hundred points).
+            ranked = sorted(
+                ((self._coarse_fitness(scene, template, pose), pose) for pose, _ in candidates),
+                key=lambda x: -x[0],
+            )
+            best: Found | None = None
+            for fitness, pose in ranked[: c.refine_per_cluster]:
+                # Refining is the dear part: only poses about as well supported as the best yet.
+                if fitness < max(c.min_coarse_fitness, c.coarse_ratio * best_coarse):
+                    continue
+                best_coarse = max(best_coarse, fitness)
+                refined = self._refine(scene, template, pose)
+                instance = self._verify(scene, template, refined)
+                if instance is not None and (best is None or instance.score > best.score):
+                    best = instance
+            if best is not None:
+                found.append(best)
         return self.resolve(found)[: c.max_instances]
 
     def resolve(self, candidates: list[Found]) -> list[Found]:
@@ -227,37 +311,67 @@ class Detector:
         return kept
 
     # Private interface ----------------------------------------------------------------------
-    def _describe(
+    def _radii(self, diameter_m: float) -> tuple[float, float]:
+        """Descriptor and frame supports of a template this large (rounded: shared scene work)."""
+        c = self.config
+        step = c.radius_step_m
+
+        def rounded(factor: float) -> float:
+            return max(c.min_radius_m, round(factor * diameter_m / step) * step)
+
+        return rounded(c.descriptor_radius_factor), rounded(c.frame_radius_factor)
+
+    def _shot(
         self,
         points: np.ndarray,
         normals: np.ndarray,
-        colours: np.ndarray | None,
+        lab: np.ndarray | None,
         tree: cKDTree,
-        *,
-        nms_radius_m: float | None = None,
-        threshold: float | None = None,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        keypoints: np.ndarray,
+        radius_m: float,
+        frame_radius_m: float,
+    ) -> tuple[np.ndarray, np.ndarray]:
         c = self.config
-        keypoints = harris3d(
-            points, normals, radius_m=c.harris_radius_m,
-            nms_radius_m=c.harris_nms_radius_m if nms_radius_m is None else nms_radius_m,
-            threshold=c.harris_threshold if threshold is None else threshold, tree=tree,
+        return shot_descriptors(
+            points, normals, points[keypoints], radius_m=radius_m, lab=lab,
+            keypoint_lab=None if lab is None else lab[keypoints], tree=tree,
+            max_neighbours=c.descriptor_max_neighbours, frame_radius_m=frame_radius_m,
+            keypoint_normals=normals[keypoints], min_normal_cos=c.facing_cos,
         )  # fmt: skip
-        lab = rgb_to_lab(colours) if (colours is not None and c.colour) else None
-        descriptors, frames = shot_descriptors(
-            points, normals, points[keypoints], radius_m=c.descriptor_radius_m, lab=lab,
-            keypoint_lab=None if lab is None else lab[keypoints], tree=tree, max_neighbours=c.descriptor_max_neighbours,
-        )  # fmt: skip
-        return keypoints, frames, descriptors
 
-    @staticmethod
-    def _comparable(scene: PreparedScene, template: PreparedTemplate) -> tuple[np.ndarray, np.ndarray]:
-        """Both as colour SHOT when both have colour, else both as SHOT."""
-        if scene.descriptors.shape[1] == template.descriptors.shape[1]:
-            return scene.descriptors, template.descriptors
-        s = shape_part(scene.descriptors) if scene.descriptors.shape[1] > template.descriptors.shape[1] else scene.descriptors
-        t = shape_part(template.descriptors) if template.descriptors.shape[1] > s.shape[1] else template.descriptors
+    def scene_descriptors(self, scene: PreparedScene, radius_m: float, frame_radius_m: float) -> np.ndarray:
+        """The scene keypoints' raw descriptors at these supports (computed once per scene)."""
+        key = (round(radius_m, 6), round(frame_radius_m, 6))
+        if key not in scene.cache:
+            lab = rgb_to_lab(scene.colours) if (scene.colours is not None and self.config.colour) else None
+            scene.cache[key] = self._shot(
+                scene.points, scene.normals, lab, scene.tree, scene.keypoints, radius_m, frame_radius_m
+            )[0]
+        return scene.cache[key]
+
+    def _comparable(self, scene: PreparedScene, template: PreparedTemplate) -> tuple[np.ndarray, np.ndarray]:
+        """Both as colour SHOT when both have colour, else both as SHOT (then x-invariant)."""
+        key = ("comparable", template.radius_m, template.frame_radius_m, template.descriptors.shape[1])
+        s = scene.cache.get(key)
+        if s is None:
+            s = self.scene_descriptors(scene, template.radius_m, template.frame_radius_m)
+            if s.shape[1] > template.descriptors.shape[1]:
+                s = shape_part(s)
+            if self.config.azimuth_invariant:
+                s = azimuth_invariant(s)
+            scene.cache[key] = s
+        t = template.descriptors
+        if t.shape[1] > scene_width(scene, self.config):
+            t = shape_part(t)
+        if self.config.azimuth_invariant:
+            t = azimuth_invariant(t)
         return s, t
+
+    def _coarse_fitness(self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray) -> float:
+        """Share of a few hundred model points with a scene point within two inlier distances."""
+        moved = transform_points(pose, template.points[template.sparse])
+        distance, _ = scene.tree.query(moved, distance_upper_bound=2 * self.config.inlier_m, workers=1)
+        return float(np.isfinite(distance).mean())
 
     def _support(
         self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray, distance_m: float
@@ -295,6 +409,7 @@ class Detector:
         result = self._icp.register(source, Cloud(crop.points), initial=pose)
         return result.target_from_source
 
+
     def _verify(self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray) -> Found | None:
         """The instance if the refined pose is well supported and contradicts nothing."""
         c = self.config
@@ -330,3 +445,8 @@ class Detector:
             moved.max(axis=0),
             support,
         )
+
+
+def scene_width(scene: PreparedScene, config: DetectionConfig) -> int:
+    """Length of the scene's raw descriptors: 1344 with colours (and colour on), else 352."""
+    return 1344 if (scene.colours is not None and config.colour) else 352

@@ -22,7 +22,17 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["Cluster", "hough_clusters", "kabsch", "match_descriptors", "pose_of_cluster"]
+__all__ = [
+    "Cluster",
+    "consensus_poses",
+    "grid_peaks",
+    "hough_clusters",
+    "kabsch",
+    "match_descriptors",
+    "match_knn",
+    "normal_pose_votes",
+    "pose_of_cluster",
+]
 
 
 def match_descriptors(
@@ -150,3 +160,194 @@ def pose_of_cluster(
         if refined_mask.sum() >= mask.sum():
             pose, mask = refined, refined_mask
     return pose, mask
+
+
+# Engineered variants (used by the detector) ------------------------------------------------
+def match_knn(
+    scene: np.ndarray,
+    template: np.ndarray,
+    *,
+    k: int,
+    max_squared_distance: float,
+    ratio: float = 0.0,
+    chunk: int = 1024,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The ``k`` nearest template descriptors of each scene descriptor, flat.
+
+    Kept when the squared distance is below ``max_squared_distance`` and, with ``ratio`` > 0,
+    below ``(1 + ratio)`` times the scene descriptor's best squared distance (a relative
+    threshold: on texture-less parts the true match is rarely the very nearest, but it is
+    rarely far behind it either). Returns ``(scene_index, template_index, squared_distance)``.
+    """
+    if len(scene) == 0 or len(template) == 0:
+        empty = np.zeros(0, np.int64)
+        return empty, empty, np.zeros(0)
+    k = min(k, len(template))
+    t = np.ascontiguousarray(template.T)
+    s_out, t_out, d_out = [], [], []
+    for start in range(0, len(scene), chunk):
+        dots = scene[start : start + chunk] @ t
+        top = np.argpartition(-dots, k - 1, axis=1)[:, :k] if k < dots.shape[1] else np.tile(np.arange(k), (len(dots), 1))
+        sim = np.take_along_axis(dots, top, axis=1).astype(np.float64)
+        squared = np.maximum(2.0 - 2.0 * sim, 0.0)
+        keep = squared < max_squared_distance
+        if ratio > 0:
+            keep &= squared <= (1.0 + ratio) * squared.min(axis=1, keepdims=True) + 1e-9
+        rows, cols = np.nonzero(keep)
+        s_out.append(rows + start)
+        t_out.append(top[rows, cols])
+        d_out.append(squared[rows, cols])
+    return np.concatenate(s_out), np.concatenate(t_out), np.concatenate(d_out)
+
+
+def _align_vectors(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) smallest rotations taking unit vectors ``a`` to ``b`` (Rodrigues)."""
+    v = np.cross(a, b)
+    c = np.einsum("ij,ij->i", a, b)
+    vx = np.zeros((len(a), 3, 3))
+    vx[:, 0, 1], vx[:, 0, 2], vx[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    vx[:, 1, 0], vx[:, 2, 0], vx[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
+    factor = 1.0 / np.maximum(1.0 + c, 1e-9)
+    out = np.eye(3) + vx + np.einsum("nij,njk->nik", vx, vx) * factor[:, None, None]
+    # Opposite vectors: a half turn about any axis perpendicular to a.
+    opposite = c < -1.0 + 1e-9
+    if opposite.any():
+        axis = np.cross(a[opposite], [1.0, 0.0, 0.0])
+        weak = np.linalg.norm(axis, axis=1) < 1e-6
+        axis[weak] = np.cross(a[opposite][weak], [0.0, 1.0, 0.0])
+        axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+        out[opposite] = 2.0 * np.einsum("ni,nj->nij", axis, axis) - np.eye(3)
+    return out
+
+
+def _about(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) rotations by ``angle`` about unit ``axis`` (n, 3)."""
+    x, y, z = axis.T
+    c, s = np.cos(angle), np.sin(angle)
+    C = 1.0 - c
+    return np.stack(
+        [
+            np.stack([c + x * x * C, x * y * C - z * s, x * z * C + y * s], axis=-1),
+            np.stack([y * x * C + z * s, c + y * y * C, y * z * C - x * s], axis=-1),
+            np.stack([z * x * C - y * s, z * y * C + x * s, c + z * z * C], axis=-1),
+        ],
+        axis=1,
+    )
+
+
+def normal_pose_votes(
+    scene_points: np.ndarray,
+    scene_normals: np.ndarray,
+    template_points: np.ndarray,
+    template_normals: np.ndarray,
+    reference: np.ndarray,
+    *,
+    steps: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Poses ``(n * steps, 4, 4)`` and reference-point votes ``(n * steps, 3)`` of correspondences.
+
+    A correspondence of oriented points fixes a pose up to a turn about the normal: it aligns
+    the normals and tries ``steps`` turns. Each pose votes where it puts the template's
+    reference point (the Hough vote of Tombari & Di Stefano with the frame's unstable ``x`` axis
+    swept instead of trusted), so the votes of one instance meet at its reference point.
+    Vote ``i * steps + j`` is correspondence ``i``'s ``j``-th turn.
+    """
+    n = len(scene_points)
+    align = _align_vectors(template_normals, scene_normals)  # (n, 3, 3)
+    angles = np.tile(np.arange(steps) * (2.0 * np.pi / steps), n)
+    axes = np.repeat(scene_normals, steps, axis=0)
+    rotations = np.einsum("nij,njk->nik", _about(axes, angles), np.repeat(align, steps, axis=0))
+    translations = np.repeat(scene_points, steps, axis=0) - np.einsum(
+        "nij,nj->ni", rotations, np.repeat(template_points, steps, axis=0)
+    )
+    poses = np.tile(np.eye(4), (n * steps, 1, 1))
+    poses[:, :3, :3], poses[:, :3, 3] = rotations, translations
+    votes = rotations @ reference + translations
+    return poses, votes
+
+
+def grid_peaks(votes: np.ndarray, owners: np.ndarray, *, bin_m: float, min_votes: int, max_peaks: int) -> list[np.ndarray]:
+    """Greedy peaks of a 3D voting grid: each the votes in a 3x3x3 block of bins.
+
+    A block's strength is the number of distinct ``owners`` (correspondences) that voted in it,
+    so one correspondence's swept turns count once. Peaks are taken strongest first; the bins of
+    a taken block are spent.
+    """
+    if len(votes) == 0:
+        return []
+    cells = np.floor(votes / bin_m).astype(np.int64)
+    cells -= cells.min(axis=0)
+    dims = cells.max(axis=0) + 3
+    flat = ((cells[:, 0] + 1) * dims[1] + cells[:, 1] + 1) * dims[2] + cells[:, 2] + 1
+    # One vote per (cell, owner).
+    span = int(owners.max()) + 1
+    pair_code = np.unique(flat * span + owners)
+    pair_cell = pair_code // span
+    keys, counts = np.unique(pair_cell, return_counts=True)
+    offsets = np.array([(a * dims[1] + b) * dims[2] + c for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)])
+    neighbour = keys[:, None] + offsets[None]
+    at = np.searchsorted(keys, neighbour)
+    at = np.minimum(at, len(keys) - 1)
+    present = keys[at] == neighbour
+    block = np.where(present, counts[at], 0).sum(axis=1)
+    spent = np.zeros(len(keys), dtype=bool)
+    order = np.argsort(-block, kind="stable")
+    peaks: list[np.ndarray] = []
+    vote_key = np.searchsorted(keys, flat)
+    pair_key = np.searchsorted(keys, pair_cell)
+    for peak in order:
+        if len(peaks) >= max_peaks or block[peak] < min_votes:
+            break
+        if spent[peak]:
+            continue
+        cells_here = at[peak][present[peak]]
+        live = cells_here[~spent[cells_here]]
+        if np.unique(pair_code[np.isin(pair_key, live)] % span).size < min_votes:
+            continue
+        spent[cells_here] = True
+        peaks.append(np.flatnonzero(np.isin(vote_key, live)))
+    return peaks
+
+
+def consensus_poses(
+    poses: np.ndarray,
+    scene_points: np.ndarray,
+    template_points: np.ndarray,
+    *,
+    inlier_m: float,
+    count: int,
+    distinct_deg: float = 20.0,
+    distinct_m: float = 0.01,
+) -> list[tuple[np.ndarray, int]]:
+    """Up to ``count`` distinct poses that most correspondences agree with, each Kabsch-refitted.
+
+    ``poses`` are candidate poses; ``scene_points`` / ``template_points`` the correspondences
+    they are checked against (a correspondence agrees when the pose maps its template point
+    within ``inlier_m`` of its scene point).
+    """
+    if len(poses) == 0:
+        return []
+    moved = np.einsum("hij,nj->hni", poses[:, :3, :3], template_points) + poses[:, None, :3, 3]
+    agree = np.sum((moved - scene_points[None]) ** 2, axis=2) < inlier_m**2
+    votes = agree.sum(axis=1)
+    out: list[tuple[np.ndarray, int]] = []
+    for h in np.argsort(-votes, kind="stable"):
+        if len(out) >= count or votes[h] < 1:
+            break
+        pose = poses[h]
+        if any(_close(pose, other, distinct_deg, distinct_m) for other, _ in out):
+            continue
+        mask = agree[h]
+        if mask.sum() >= 4:
+            refit = kabsch(template_points[mask], scene_points[mask])
+            moved_r = template_points @ refit[:3, :3].T + refit[:3, 3]
+            if (np.sum((moved_r - scene_points) ** 2, axis=1) < inlier_m**2).sum() >= mask.sum():
+                pose = refit
+        out.append((pose, int(votes[h])))
+    return out
+
+
+def _close(a: np.ndarray, b: np.ndarray, degrees: float, metres: float) -> bool:
+    r = a[:3, :3].T @ b[:3, :3]
+    angle = np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)))
+    return bool(angle < degrees and np.linalg.norm(a[:3, 3] - b[:3, 3]) < metres)

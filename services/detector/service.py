@@ -1,4 +1,4 @@
-"""The detector service: detect the library's templates in the fused model.
+"""The detector service: detect the library's templates in the fused model, scaled out.
 
 | key | model | direction |
 |---|---|---|
@@ -7,17 +7,34 @@
 | ``objectdb/list``, ``objectdb/objects/<name>`` | ObjectList, ObjectTemplate | queried |
 | ``detector/initialize`` | DetectRequest -> Detections | queryable: detect now (latest model, or the request's cloud) |
 | ``detector/detections`` | Detections | out after every detection; queryable: the latest |
+| ``detector/worker/<instance>`` | liveliness token | this instance is up and takes shares |
+| ``detector/share/<instance>`` | DetectRequest -> Detections | queryable: one share of a request |
 
-Templates are prepared once and kept until the library says they changed. Detection runs in a
-worker thread so the loop keeps answering. Not yet here: sharing a request's templates among
-several live detector instances (scale-out).
+Scale-out: the instance that gets a request (a new model, an ``initialize``) is its
+coordinator. It finds the live instances through their worker tokens, deals the request's
+templates out round-robin (sorted names, sorted instances, itself included), sends each peer its
+share and works on its own meanwhile. A peer's reply holds its share's per-template instances
+before conflicts between templates are settled; the coordinator re-verifies each of them on its
+own copy of the scene (deterministic: the same scene, template and pose give the same instance)
+and settles all conflicts at once, so the merged result is the same as one instance's. A peer
+whose token disappears, whose reply is an error or that does not answer within
+``share_timeout_s`` has its share redone by the coordinator.
+
+Only the leader (the first live instance by name) acts on a new model or answers
+``initialize``; every instance keeps the latest published Detections and answers queries for
+them. Templates are prepared once and kept until the library says they changed. Detection runs in a
+worker thread so the loop keeps answering.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import os
+import socket
 import time
+import uuid
+from collections.abc import Callable
 
 import numpy as np
 
@@ -29,13 +46,23 @@ from telepick.messages.detector import DetectRequest
 from telepick.messages.objectdb import ObjectChange, ObjectList
 
 from .config import DetectorSettings
-from .detector import Detector, PreparedTemplate
+from .detector import Detector, Found, PreparedScene, PreparedTemplate
 
-__all__ = ["Settings", "run", "to_detections"]
+__all__ = ["Settings", "deal", "run", "to_detections"]
 
 Settings = DetectorSettings
 
 log = logging.getLogger("telepick.detector")
+
+
+
+def deal(names: list[str], instances: list[str]) -> dict[str, list[str]]:
+    """Templates dealt round-robin: sorted names to sorted instances (deterministic)."""
+    order = sorted(set(instances))
+    shares: dict[str, list[str]] = {i: [] for i in order}
+    for n, name in enumerate(sorted(names)):
+        shares[order[n % len(order)]].append(name)
+    return shares
 
 
 def to_detections(found: list, *, stamp_nanos: int, model_stamp_nanos: int, frame_id: str) -> Detections:
@@ -59,55 +86,154 @@ def to_detections(found: list, *, stamp_nanos: int, model_stamp_nanos: int, fram
     return Detections(stamp_nanos=stamp_nanos, frame_id=frame_id, model_stamp_nanos=model_stamp_nanos, detections=items)
 
 
-async def run(settings: Settings, bus: Bus) -> None:
-    """Serve detections until cancelled."""
-    cell = settings.bus.cell
-    detector = Detector(settings.detection)
-    prepared: dict[str, tuple[int, PreparedTemplate]] = {}
-    latest: dict[str, object] = {"model": None, "detections": None}
-    lock = asyncio.Lock()
+def _instance_name(settings: Settings) -> str:
+    name = settings.instance or f"{socket.gethostname()}-{os.getpid()}"
+    return "".join(ch if ch.isalnum() or ch in "_-." else "-" for ch in name.lower()).strip("-.") or "detector"
 
-    async def library(names: list[str]) -> list[PreparedTemplate]:
-        if not names:
-            async for listing in bus.query(keys.objectdb_list(cell), ObjectList, timeout_s=5.0):
-                names = [o.name for o in listing.objects]
-                break
+
+def _scene_of(detector: Detector, cloud: PointCloud) -> PreparedScene:
+    return detector.prepare_scene(
+        np.asarray(cloud.points, dtype=np.float64), colours=cloud.colours,
+        normals=None if cloud.normals is None else np.asarray(cloud.normals, dtype=np.float64),
+    )  # fmt: skip
+
+
+async def run(settings: Settings, bus: Bus) -> None:
+    """Serve detections (and shares of peers' requests) until cancelled."""
+    cell = settings.bus.cell
+    me = _instance_name(settings)
+    detector = Detector(settings.detection)
+    prepared: dict[str, PreparedTemplate] = {}
+    light: dict[str, PreparedTemplate] = {}
+    latest: dict[str, object] = {"model": None, "detections": None}
+    scenes: dict[tuple, PreparedScene] = {}  # the last scene prepared (shares of one request reuse it)
+    lock = asyncio.Lock()
+    timeout = settings.scale_out.share_timeout_s
+
+    async def fetch(name: str) -> ObjectTemplate:
+        async for template in bus.query(keys.objectdb_object(cell, name), ObjectTemplate, timeout_s=10.0):
+            return template
+        raise InputError(f"the object library has no template {name!r}")
+
+    async def library_names() -> list[str]:
+        async for listing in bus.query(keys.objectdb_list(cell), ObjectList, timeout_s=5.0):
+            return sorted(o.name for o in listing.objects)
+        raise InputError("the object library did not answer")
+
+    async def templates_of(names: list[str], *, describe: bool = True) -> list[PreparedTemplate]:
+        store = prepared if describe else light
         out = []
         for name in names:
-            if name not in prepared:
-                async for template in bus.query(keys.objectdb_object(cell, name), ObjectTemplate, timeout_s=10.0):
-                    prepared[name] = (template.version, await asyncio.to_thread(_prepare, detector, template))
-                    break
-            if name in prepared:
-                out.append(prepared[name][1])
+            if name not in store and name in prepared:
+                out.append(prepared[name])  # a described template verifies as well
+                continue
+            if name not in store:
+                template = await fetch(name)
+                store[name] = await asyncio.to_thread(_prepare, detector, template, describe)
+            out.append(store[name])
         return out
+
+    def scene_for(cloud: PointCloud) -> PreparedScene:
+        key = (cloud.stamp_nanos, cloud.frame_id, len(cloud.points))
+        if key not in scenes:
+            scenes.clear()
+            scenes[key] = _scene_of(detector, cloud)
+        return scenes[key]
+
+    async def local_share(cloud: PointCloud, names: list[str]) -> list[Found]:
+        templates = await templates_of(names)
+        return await asyncio.to_thread(lambda: detector.candidates(scene_for(cloud), templates))
+
+    async def peer_share(peer: str, request: DetectRequest) -> list[tuple[str, np.ndarray]] | None:
+        """The peer's instances as (name, pose), or None when it died, failed or timed out."""
+        watch = bus.watch_liveliness(keys.detector_worker(cell, peer))
+
+        async def gone() -> None:
+            async for change in watch:
+                if not change.alive:
+                    return
+            await asyncio.Event().wait()  # the watch ended: leave it to the timeout
+
+        async def answer() -> list[tuple[str, np.ndarray]] | None:
+            async for reply in bus.query(keys.detector_share(cell, peer), Detections, payload=request, timeout_s=timeout):
+                return [(d.name, np.asarray(d.world_from_object, dtype=np.float64)) for d in reply.detections]
+            return None
+
+        tasks = [asyncio.ensure_future(answer()), asyncio.ensure_future(gone())]
+        try:
+            done, _ = await asyncio.wait(tasks, timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
+            if tasks[0] in done:
+                return tasks[0].result()
+            return None
+        except QueryError as error:
+            log.warning("peer %s failed its share: %s", peer, error)
+            return None
+        finally:
+            for task in tasks:
+                task.cancel()
+            watch.close()
 
     async def detect(cloud: PointCloud, names: list[str]) -> Detections:
         async with lock:
-            templates = await library(names)
-            if not templates:
+            names = names or await library_names()
+            if not names:
                 raise InputError("the object library has no templates to search for")
-            found = await asyncio.to_thread(
-                lambda: detector.detect(
-                    detector.prepare_scene(
-                        np.asarray(cloud.points, dtype=np.float64), colours=cloud.colours,
-                        normals=None if cloud.normals is None else np.asarray(cloud.normals, dtype=np.float64),
-                    ),
-                    templates,
+            peers = [k.rsplit("/", 1)[-1] for k in await bus.alive(keys.detector_worker(cell), timeout_s=settings.scale_out.discovery_timeout_s)]
+            shares = deal(names, [*peers, me])
+            request_id = uuid.uuid4().hex
+            remote = {
+                peer: asyncio.ensure_future(
+                    peer_share(peer, DetectRequest(stamp_nanos=time.time_ns(), request_id=request_id, templates=share, cloud=cloud))
                 )
-            )  # fmt: skip
-            message = to_detections(found, stamp_nanos=time.time_ns(), model_stamp_nanos=cloud.stamp_nanos, frame_id=cloud.frame_id)
+                for peer, share in shares.items()
+                if peer != me and share
+            }
+            found: dict[str, list[Found]] = {}
+            own = await local_share(cloud, shares.get(me, []))
+            for f in own:
+                found.setdefault(f.name, []).append(f)
+            for peer, task in remote.items():
+                result = await task
+                if result is None:  # dead, failed or too slow: its share is redone here
+                    log.warning("redoing the share of detector %s (%d templates)", peer, len(shares[peer]))
+                    for f in await local_share(cloud, shares[peer]):
+                        found.setdefault(f.name, []).append(f)
+                    continue
+                checkers = {t.name: t for t in await templates_of(sorted({n for n, _ in result}), describe=False)}
+                scene = scene_for(cloud)
+                for name, pose in result:
+                    instance = await asyncio.to_thread(detector.verify_pose, scene, checkers[name], pose)
+                    if instance is not None:
+                        found.setdefault(name, []).append(instance)
+            # Conflicts between templates settled at once, in the request's template order.
+            merged = detector.resolve([f for name in sorted(names) for f in found.get(name, [])])
+            message = to_detections(merged, stamp_nanos=time.time_ns(), model_stamp_nanos=cloud.stamp_nanos, frame_id=cloud.frame_id)
             latest["detections"] = message
             bus.publish(keys.detector_detections(cell), message)
-            log.info("%d instances of %d templates in a %d-point model", len(found), len(templates), len(cloud.points))
+            log.info("%d instances of %d templates in a %d-point model (%d instances)", len(merged), len(names),
+                     len(cloud.points), len([s for s in shares.values() if s]))  # fmt: skip
             return message
 
-    async def on_initialize(request: Request) -> Detections:
+    async def coordinator() -> bool:
+        """Whether this instance leads (the first live one by name): the others take shares."""
+        live = [k.rsplit("/", 1)[-1] for k in await bus.alive(keys.detector_worker(cell), timeout_s=settings.scale_out.discovery_timeout_s)]
+        return min([*live, me]) == me
+
+    async def on_initialize(request: Request) -> Detections | None:
+        if not await coordinator():
+            return None
         wanted = request.decode(DetectRequest) if request.payload is not None else DetectRequest(stamp_nanos=time.time_ns())
         cloud = wanted.cloud or latest["model"]
         if cloud is None:
             raise InputError("no model of the cell yet: scan first (or send a cloud)")
         return await detect(cloud, list(wanted.templates))  # type: ignore[arg-type]
+
+    async def on_share(request: Request) -> Detections:
+        wanted = request.decode(DetectRequest)
+        if wanted.cloud is None:
+            raise InputError("a share needs the cloud")
+        found = await local_share(wanted.cloud, list(wanted.templates))
+        return to_detections(found, stamp_nanos=time.time_ns(), model_stamp_nanos=wanted.cloud.stamp_nanos, frame_id=wanted.cloud.frame_id)
 
     async def on_latest(request: Request) -> Detections | None:
         return latest["detections"]  # type: ignore[return-value]
@@ -115,7 +241,7 @@ async def run(settings: Settings, bus: Bus) -> None:
     async def models() -> None:
         async for cloud in bus.subscribe(keys.fusion_cloud(cell), PointCloud):
             latest["model"] = cloud
-            if settings.detect_on_new_model:
+            if settings.detect_on_new_model and await coordinator():
                 try:
                     await detect(cloud, [])
                 except (InputError, QueryError) as error:
@@ -123,22 +249,41 @@ async def run(settings: Settings, bus: Bus) -> None:
                 except Exception:
                     log.exception("detection failed")
 
+    async def published() -> None:
+        """Keep the latest detections of whichever instance led (any instance answers)."""
+        async for message in bus.subscribe(keys.detector_detections(cell), Detections):
+            latest["detections"] = message
+
     async def changes() -> None:
         async for change in bus.subscribe(keys.objectdb_change(cell), ObjectChange):
             prepared.pop(change.name, None)
+            light.pop(change.name, None)
 
-    tokens = [bus.serve(keys.detector_initialize(cell), on_initialize), bus.serve(keys.detector_detections(cell), on_latest)]
+    tokens: list = [
+        bus.serve(keys.detector_initialize(cell), on_initialize),
+        bus.serve(keys.detector_detections(cell), on_latest),
+        bus.serve(keys.detector_share(cell, me), on_share),
+    ]
+    tokens.append(bus.declare_token(keys.detector_worker(cell, me)))
     try:
-        await asyncio.gather(models(), changes())
+        await asyncio.gather(models(), changes(), published())
     finally:
         for token in tokens:
-            token.undeclare()
+            _undeclare(token.undeclare)
 
 
-def _prepare(detector: Detector, template: ObjectTemplate) -> PreparedTemplate:
+def _undeclare(undeclare: Callable[[], object]) -> None:
+    try:
+        undeclare()
+    except Exception:  # a closed session: nothing left to undeclare
+        log.debug("undeclare failed", exc_info=True)
+
+
+def _prepare(detector: Detector, template: ObjectTemplate, describe: bool = True) -> PreparedTemplate:
     return detector.prepare_template(
         template.name,
         np.asarray(template.points, dtype=np.float64),
         normals=None if template.normals is None else np.asarray(template.normals, dtype=np.float64),
         colours=template.colours,
+        describe=describe,
     )

@@ -6,7 +6,7 @@ surface by propagation along a minimum spanning tree of the kNN graph (edges cos
 ``1 - |n_i . n_j|``, so the signs travel across smooth parts first, as in Hoppe et al. 1992),
 computed without a per-point loop: every sign is the product of the relative signs on its path
 to the root, gathered by pointer jumping. Each connected part is then turned so that most of its
-normals point up (+z), which suits a cell modelled with z up (a table and what lies on it).
+normals point away from its centroid (outwards), or up (+z) where that is unclear.
 """
 
 from __future__ import annotations
@@ -45,12 +45,16 @@ def surface_normals(
     index = neighbours(tree, points, k=knn, radius_m=radius_m)
     normals = estimate_normals(points, index, viewpoint=viewpoint)
     if viewpoint is None:
-        normals = orient_consistently(normals, index)
+        normals = orient_consistently(normals, index, points=points)
     return normals
 
 
-def orient_consistently(normals: np.ndarray, index: np.ndarray) -> np.ndarray:
-    """Flip normals so that neighbours agree, then each connected part mostly faces +z."""
+def orient_consistently(normals: np.ndarray, index: np.ndarray, *, points: np.ndarray | None = None) -> np.ndarray:
+    """Flip normals so that neighbours agree, then each connected part faces outwards.
+
+    Outwards: away from the part's centroid (right for a whole object and for the seen side of
+    one); without ``points``, or where that says little, +z (a cell modelled with z up).
+    """
     n, k = index.shape
     rows = np.repeat(np.arange(n), k)
     cols = index.ravel()
@@ -78,5 +82,11 @@ def orient_consistently(normals: np.ndarray, index: np.ndarray) -> np.ndarray:
         up = up[up]
     oriented = normals * sign[:n, None]
     upward = np.bincount(labels, oriented[:, 2], minlength=parts)
+    if points is not None:
+        count = np.maximum(np.bincount(labels, minlength=parts), 1)
+        centres = np.stack([np.bincount(labels, points[:, a], minlength=parts) for a in range(3)], axis=1) / count[:, None]
+        away = np.einsum("ij,ij->i", oriented, points - centres[labels])
+        outward = np.bincount(labels, np.sign(away), minlength=parts) / count
+        upward = np.where(np.abs(outward) > 0.2, outward, upward)
     oriented[upward[labels] < 0] *= -1.0
     return oriented

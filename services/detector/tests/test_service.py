@@ -1,0 +1,156 @@
+"""The detector service on the in-memory bus: a new model -> Detections, the latest on query, and
+scale-out (shares among live instances, a dying instance's share redone, merged == one)."""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from telepick import keys
+from telepick.bus import InMemoryBus, Request
+from telepick.detector.config import DetectorSettings
+from telepick.detector.detector import Detector
+from telepick.detector.service import deal, run
+from telepick.messages import Detections, ObjectTemplate, PointCloud
+from telepick.objectdb.config import ObjectDbSettings
+from telepick.objectdb.files import sample_surface
+from telepick.objectdb.service import run as run_objectdb
+from telepick.robot.assets import asset_path, object_catalogue, read_mesh
+
+NAMES = ["tless_obj_06", "tless_obj_19", "tless_obj_25"]
+CELL = "c1"
+
+
+def _templates() -> dict[str, ObjectTemplate]:
+    out = {}
+    for name in NAMES:
+        vertices, triangles = read_mesh(asset_path(object_catalogue()[name]))
+        points, normals, _ = sample_surface(vertices, triangles, count=12000, seed=1)
+        out[name] = ObjectTemplate(stamp_nanos=1, name=name, points=points.astype(np.float32), normals=normals.astype(np.float32))
+    return out
+
+
+def _scene(templates: dict[str, ObjectTemplate]) -> tuple[PointCloud, dict[str, np.ndarray]]:
+    """The three parts, sampled anew with noise, 25 cm apart at known poses."""
+    rng = np.random.default_rng(3)
+    clouds, truth = [], {}
+    for i, name in enumerate(NAMES):
+        vertices, triangles = read_mesh(asset_path(object_catalogue()[name]))
+        points, _, _ = sample_surface(vertices, triangles, count=8000, seed=10 + i)
+        pose = np.eye(4)
+        pose[:3, :3] = Rotation.random(random_state=20 + i).as_matrix()
+        pose[:3, 3] = [0.25 * i, 0.0, 0.5]
+        clouds.append(points @ pose[:3, :3].T + pose[:3, 3] + rng.normal(0, 3e-4, points.shape))
+        truth[name] = pose
+    cloud = PointCloud(stamp_nanos=5, frame_id="world", points=np.concatenate(clouds).astype(np.float32))
+    return cloud, truth
+
+
+def _settings(instance: str) -> DetectorSettings:
+    settings = DetectorSettings(instance=instance)
+    return settings
+
+
+@pytest.fixture(scope="module")
+def data() -> tuple[dict[str, ObjectTemplate], PointCloud, dict[str, np.ndarray], list]:
+    templates = _templates()
+    cloud, truth = _scene(templates)
+    # What one detector finds, straight from the pipeline (the reference for every merge).
+    detector = Detector(_settings("x").detection)
+    prepared = [
+        detector.prepare_template(n, np.asarray(t.points, float), normals=np.asarray(t.normals, float))
+        for n, t in sorted(templates.items())
+    ]
+    scene = detector.prepare_scene(np.asarray(cloud.points, float))
+    return templates, cloud, truth, detector.detect(scene, prepared)
+
+
+async def _library(bus: InMemoryBus, tmp_path: Path, templates: dict[str, ObjectTemplate]) -> asyncio.Task:
+    settings = ObjectDbSettings(database_path=tmp_path / "lib.sqlite")
+    task = asyncio.create_task(run_objectdb(settings, bus))
+    await asyncio.sleep(0.05)
+    for name, template in templates.items():
+        async for _ in bus.query(keys.objectdb_object(CELL, name), ObjectTemplate, payload=template):
+            break
+    return task
+
+
+def _same(message: Detections, reference: list) -> None:
+    assert [d.name for d in message.detections] == [f.name for f in reference]
+    for d, f in zip(message.detections, reference, strict=True):
+        assert np.allclose(d.world_from_object, f.scene_from_model, atol=1e-9)
+
+
+def test_deal_is_round_robin_and_deterministic() -> None:
+    assert deal(["d", "a", "c", "b", "e"], ["y", "x"]) == {"x": ["a", "c", "e"], "y": ["b", "d"]}
+    assert deal(["a"], ["x", "x"]) == {"x": ["a"]}
+
+
+def test_a_new_model_is_detected_and_the_latest_answers_queries(tmp_path: Path, data) -> None:  # noqa: ANN001
+    templates, cloud, truth, reference = data
+
+    async def scenario() -> None:
+        bus = InMemoryBus()
+        library = await _library(bus, tmp_path, templates)
+        detector = asyncio.create_task(run(_settings("a"), bus))
+        await asyncio.sleep(0.05)
+        published = bus.subscribe(keys.detector_detections(CELL), Detections)
+        bus.publish(keys.fusion_cloud(CELL), cloud)
+        message = await published.next(90.0)
+        assert message.model_stamp_nanos == 5
+        assert sorted(d.name for d in message.detections) == NAMES
+        for d in message.detections:  # (the pipeline's accuracy is bench's business; 1.5 cm here)
+            assert np.linalg.norm(d.world_from_object[:3, 3] - truth[d.name][:3, 3]) < 0.015
+        _same(message, reference)
+        latest = [m async for m in bus.query(keys.detector_detections(CELL), Detections)]
+        assert latest and latest[0].detections == message.detections
+        for task in (detector, library):
+            task.cancel()
+        await asyncio.gather(detector, library, return_exceptions=True)
+
+    asyncio.run(scenario())
+
+
+def test_two_instances_share_a_request_and_a_dying_one_is_redone(tmp_path: Path, data) -> None:  # noqa: ANN001
+    templates, cloud, _, reference = data
+
+    async def scenario() -> None:
+        bus = InMemoryBus()
+        library = await _library(bus, tmp_path, templates)
+        a = asyncio.create_task(run(_settings("a"), bus))
+        b = asyncio.create_task(run(_settings("b"), bus))
+        await asyncio.sleep(0.05)
+        shares: list[list[str]] = []
+        b_share = bus.watch_liveliness(keys.detector_worker(CELL, "b"))  # (b serves its share itself)
+        [merged] = [m async for m in bus.query(keys.detector_initialize(CELL), Detections, payload=_request(cloud), timeout_s=120)]
+        _same(merged, reference)  # two instances: the same result as one
+        b_share.close()
+
+        # A third instance that takes its share and dies without answering: redone by "a".
+        token = bus.declare_token(keys.detector_worker(CELL, "c"))
+
+        async def dying(request: Request) -> Detections:
+            shares.append(list(request.decode(type(_request(cloud))).templates))
+            token.undeclare()
+            await asyncio.sleep(3600)
+            raise AssertionError("unreachable")
+
+        bus.serve(keys.detector_share(CELL, "c"), dying)
+        [merged] = [m async for m in bus.query(keys.detector_initialize(CELL), Detections, payload=_request(cloud), timeout_s=120)]
+        assert shares == [deal(NAMES, ["a", "b", "c"])["c"]] and shares[0]
+        _same(merged, reference)
+        for task in (a, b, library):
+            task.cancel()
+        await asyncio.gather(a, b, library, return_exceptions=True)
+
+    asyncio.run(scenario())
+
+
+def _request(cloud: PointCloud):  # noqa: ANN202
+    from telepick.messages.detector import DetectRequest
+
+    return DetectRequest(stamp_nanos=7, cloud=cloud)
