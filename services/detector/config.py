@@ -86,6 +86,32 @@ class DetectionConfig(_Section):
     max_rmse_m: float = Field(default=0.003, gt=0, description="Most inlier RMSE after refinement")
     max_overlap: float = Field(default=0.3, ge=0, le=1, description="Most shared scene support with a better instance")
     max_instances: int = Field(default=10, ge=1, description="Most instances of one template")
+    # Cluster hypotheses (a second generator: one object per Euclidean cluster, see clusters.py).
+    hough_hypotheses: bool = Field(default=True, description="The paper's generator (SHOT + Hough); off: clusters only")
+    cluster_hypotheses: bool = Field(default=True, description="Also try poses per Euclidean cluster of the scene")
+    cluster_radius_m: float = Field(default=0.012, gt=0, description="Points closer than this join a cluster")
+    cluster_min_points: int = Field(default=40, ge=1, description="Smaller clusters (at the working voxel) are noise")
+    cluster_extent_factor: float = Field(
+        default=1.3, gt=0, description="Clusters larger than this x the template's diameter hold several objects"
+    )
+    cluster_points: int = Field(default=150, ge=10, description="Cluster points the batched ICP uses")
+    cluster_yaws: int = Field(default=12, ge=1, description="Yaws tried per resting face")
+    cluster_icp_thresholds_m: list[float] = Field(
+        default=[0.03, 0.02, 0.015, 0.01, 0.008, 0.006, 0.005, 0.005], min_length=1,
+        description="Pairing distance per batched ICP iteration",
+    )
+    cluster_icp_keep: list[int] = Field(
+        default=[10000, 10000, 48, 24, 12, 8, 6, 4], min_length=1, description="Hypotheses kept after each iteration"
+    )
+    cluster_refine: int = Field(default=3, ge=1, description="Best poses per cluster and template refined and verified")
+    cluster_refine_distances_m: list[float] = Field(
+        default=[0.006, 0.003], min_length=1, description="Point-to-plane ICP (cluster onto template) stages"
+    )
+    cluster_refine_points: int = Field(default=3000, ge=20, description="Cluster points the refinement uses")
+    cluster_min_share: float = Field(
+        default=0.4, ge=0, le=1, description="Least share of the cluster a coarse pose explains to be refined"
+    )
+    cluster_refine_iterations: int = Field(default=20, ge=1, description="Iterations per stage")
 
 
 class ScaleOutConfig(_Section):

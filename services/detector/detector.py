@@ -31,6 +31,7 @@ from telepick.fusion.cloud import Cloud, transform_points
 from telepick.fusion.register import ColouredICP, Scale
 from telepick.objectdb.segment import fit_plane_ransac
 
+from .clusters import batched_icp, euclidean_clusters, initial_poses, rest_rotations
 from .config import DetectionConfig
 from .descriptors import azimuth_invariant, rgb_to_lab, shape_part, shot_descriptors
 from .grouping import consensus_poses, grid_peaks, match_knn, normal_pose_votes
@@ -69,6 +70,7 @@ class PreparedTemplate:
     frame_radius_m: float
     tree: cKDTree = field(repr=False)
     sparse: np.ndarray = field(repr=False)  # indices of a few hundred points, for quick checks
+    rests: np.ndarray | None = field(default=None, repr=False)  # (F, 3, 3) stable faces laid down
 
 
 @dataclass(frozen=True)
@@ -84,6 +86,8 @@ class PreparedScene:
     oriented: bool = True  # normals' signs known (given, or towards a viewpoint), not guessed
     harris: int = 0  # how many keypoints are Harris-3D's
     cache: dict = field(default_factory=dict, repr=False, compare=False)
+    labels: np.ndarray | None = field(default=None, repr=False)  # Euclidean cluster of each point (-1: none)
+    plane: np.ndarray | None = None  # the support plane (n, d), n towards the objects, when found
 
 
 @dataclass(frozen=True)
@@ -100,6 +104,8 @@ class Found:
     bbox_min: np.ndarray  # in the scene frame (axis-aligned box of the posed model)
     bbox_max: np.ndarray
     support: np.ndarray = field(repr=False)  # scene point indices explained by this instance
+    cluster: int = -1  # the scene cluster holding it (-1: none, or one holding several objects)
+    coverage: float = 0.0  # share of that cluster's points it explains
 
 
 class Detector:
@@ -152,10 +158,14 @@ class Detector:
         else:
             descriptors, frames = np.zeros((0, 352), np.float32), np.zeros((0, 3, 3))
         sparse = np.random.default_rng(0).permutation(len(cloud.points))[:400]
+        try:
+            rests = rest_rotations(cloud.points) if c.cluster_hypotheses else None
+        except Exception:  # a flat or degenerate template has no hull: principal axes only
+            rests = None
         return PreparedTemplate(
             name, cloud.points, normals_, cloud.colours, cloud.points[keypoints], normals_[keypoints], frames,
             descriptors, centre, cloud.points.min(axis=0), cloud.points.max(axis=0), diameter, radius,
-            frame_radius, tree, np.sort(sparse),
+            frame_radius, tree, np.sort(sparse), rests,
         )  # fmt: skip
 
     def prepare_scene(
@@ -172,10 +182,11 @@ class Detector:
         colours = None if colours is None else np.asarray(colours, np.uint8)
         raw = downsample(points, c.refine_voxel_m, colours=colours)
         cloud = downsample(points, c.voxel_m, colours=colours, normals=normals)
+        first = None
         if c.remove_plane and len(cloud) >= 3:
             # The table (or floor) holds no object and most of the points: leave it out.
             # Then parallel planes (a mat, a tray, a shelf) that hold a good part of it too.
-            total, first = len(cloud), None
+            total = len(cloud)
             for _ in range(c.max_planes):
                 found = fit_plane_ransac(cloud.points, distance_m=c.plane_distance_m)
                 if found is None or len(cloud) < 3:
@@ -195,8 +206,11 @@ class Detector:
                     break
                 if first is None:
                     # Turned towards what stands on it; everything below it goes too.
+                    # Counted beyond the support's noisy layers (a fused scan's table is a few mm
+                    # thick, and there are more of those points below the fit than objects above).
                     signed = cloud.points @ plane[:3] + plane[3]
-                    if np.count_nonzero(signed[~inliers] < 0) > np.count_nonzero(signed[~inliers] > 0):
+                    far = 3 * c.plane_distance_m
+                    if np.count_nonzero(signed < -far) > np.count_nonzero(signed > far):
                         plane = -plane
                     first = plane
                     keep = cloud.points @ plane[:3] + plane[3] > c.plane_distance_m
@@ -221,9 +235,14 @@ class Detector:
         grid = grid_subsample(cloud.points, c.scene_spacing_m) if c.scene_spacing_m > 0 else np.zeros(0, np.int64)
         keypoints = np.r_[harris, np.setdiff1d(grid, harris)].astype(np.int64)
         oriented = normals is not None or viewpoint is not None
+        labels = None
+        if c.cluster_hypotheses:
+            labels = euclidean_clusters(cloud.points, c.cluster_radius_m, c.cluster_min_points)
+        plane = first
         return PreparedScene(
-            cloud.points, normals_, cloud.colours, tree, keypoints, raw, oriented, len(harris)
-        )
+            cloud.points, normals_, cloud.colours, tree, keypoints, raw, oriented, len(harris),
+            labels=labels, plane=plane,
+        )  # fmt: skip
 
     def detect(self, scene: PreparedScene, templates: list[PreparedTemplate]) -> list[Found]:
         """Every verified instance of the templates in the scene, best first."""
@@ -245,6 +264,16 @@ class Detector:
     def detect_template(self, scene: PreparedScene, template: PreparedTemplate) -> list[Found]:
         """Verified instances of one template (before conflicts with other templates)."""
         c = self.config
+        found = self._hough_instances(scene, template) if c.hough_hypotheses else []
+        if c.cluster_hypotheses and scene.labels is not None:
+            found += self._cluster_instances(scene, template)
+        return self.resolve(found)[: c.max_instances]
+
+    def _hough_instances(self, scene: PreparedScene, template: PreparedTemplate) -> list[Found]:
+        """The paper's generator: SHOT correspondences, Hough votes, refined, verified."""
+        c = self.config
+        if len(template.descriptors) == 0:
+            return []
         scene_desc, template_desc = self._comparable(scene, template)
         # Correspondences.
         s_idx, t_idx, _ = match_knn(
@@ -295,13 +324,74 @@ class Detector:
                     best = instance
             if best is not None:
                 found.append(best)
-        return self.resolve(found)[: c.max_instances]
+        return found
+
+    def _clusters(self, scene: PreparedScene) -> list[tuple[int, np.ndarray, float]]:
+        """(label, point indices, extent) of each scene cluster (computed once per scene)."""
+        if "clusters" not in scene.cache:
+            labels = scene.labels
+            out = []
+            if labels is not None and len(labels):
+                order = np.argsort(labels, kind="stable")
+                bounds = np.searchsorted(labels[order], np.arange(labels.max() + 2))
+                for label in range(labels.max() + 1):
+                    members = order[bounds[label] : bounds[label + 1]]
+                    pts = scene.points[members]
+                    out.append((label, members, float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0)))))
+            scene.cache["clusters"] = out
+        return scene.cache["clusters"]
+
+    def _cluster_instances(self, scene: PreparedScene, template: PreparedTemplate) -> list[Found]:
+        """The second generator: per cluster, poses from principal axes and resting faces,
+        ranked by a batched ICP of the cluster onto the template, the best refined and verified."""
+        c = self.config
+        rng = np.random.default_rng(0)
+        found: list[Found] = []
+        for label, members, extent in self._clusters(scene):
+            if extent > c.cluster_extent_factor * template.diameter_m or len(members) < c.min_inliers // 2:
+                continue
+            pick = members if len(members) <= c.cluster_points else rng.choice(members, c.cluster_points, replace=False)
+            cluster = scene.points[pick]
+            poses = initial_poses(
+                cluster, template.points, template.rests if template.rests is not None else np.zeros((0, 3, 3)),
+                plane=scene.plane, yaws=c.cluster_yaws,
+            )  # fmt: skip
+            poses, share = batched_icp(
+                poses, cluster, template.tree, template.points,
+                thresholds=c.cluster_icp_thresholds_m, keep=c.cluster_icp_keep,
+            )  # fmt: skip
+            # The cluster lies on the model: a template that cannot explain most of it is not it.
+            poses = poses[share >= c.cluster_min_share]
+            best: Found | None = None
+            for pose in _distinct(poses, c.cluster_refine, template.diameter_m * 0.05):
+                instance = self._verify(scene, template, self._refine_on_cluster(scene, template, pose, label))
+                if instance is not None and instance.cluster == label and (
+                    best is None or _choice(instance) > _choice(best)
+                ):
+                    best = instance
+            if best is not None:
+                found.append(best)
+        return found
 
     def resolve(self, candidates: list[Found]) -> list[Found]:
-        """Best first; drop an instance whose scene support a better one mostly claims."""
+        """Best first; drop an instance whose scene support a better one mostly claims.
+
+        A cluster of the scene that holds one object (see ``Found.cluster``) keeps only its
+        best explanation (share of the template supported x share of the cluster explained),
+        whichever generator or template made it.
+        """
+        if self.config.cluster_hypotheses:
+            best: dict[int, Found] = {}
+            rest: list[Found] = []
+            for candidate in candidates:
+                if candidate.cluster < 0:
+                    rest.append(candidate)
+                elif candidate.cluster not in best or _choice(candidate) > _choice(best[candidate.cluster]):
+                    best[candidate.cluster] = candidate
+            candidates = rest + list(best.values())
         kept: list[Found] = []
         claimed = np.zeros(0, dtype=np.int64)
-        for candidate in sorted(candidates, key=lambda f: -f.score):
+        for candidate in sorted(candidates, key=lambda f: (-f.score, f.name)):
             if len(candidate.support) and len(claimed):
                 shared = np.isin(candidate.support, claimed, assume_unique=False).mean()
                 if shared > self.config.max_overlap:
@@ -410,6 +500,42 @@ class Detector:
         return result.target_from_source
 
 
+    def _refine_on_cluster(
+        self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray, label: int
+    ) -> np.ndarray:
+        """Point-to-plane ICP (Open3D's) of the cluster's refinement-resolution points onto the
+        template (scene -> model: every cluster point lies on the model, not the reverse)."""
+        import open3d as o3d
+
+        c = self.config
+        if "raw_labels" not in scene.cache:
+            _, nearest = scene.tree.query(scene.raw.points, distance_upper_bound=c.voxel_m, workers=-1)
+            labels = np.r_[scene.labels, -1][nearest]  # far from every working point: none
+            order = np.argsort(labels, kind="stable")
+            bounds = np.searchsorted(labels[order], np.arange(-1, labels.max() + 2))
+            scene.cache["raw_labels"] = (order, bounds)
+        order, bounds = scene.cache["raw_labels"]
+        members = order[bounds[label + 1] : bounds[label + 2]]
+        if len(members) < 20:
+            return pose
+        if len(members) > c.cluster_refine_points:
+            members = np.random.default_rng(label).choice(members, c.cluster_refine_points, replace=False)
+        key = ("o3d_template", template.name, id(template))
+        if key not in scene.cache:
+            target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(template.points))
+            target.normals = o3d.utility.Vector3dVector(template.normals)
+            scene.cache[key] = target
+        source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.raw.points[members]))
+        reg = o3d.pipelines.registration
+        model_from_scene = np.linalg.inv(pose)
+        for distance in c.cluster_refine_distances_m:
+            result = reg.registration_icp(
+                source, scene.cache[key], distance, model_from_scene, reg.TransformationEstimationPointToPlane(),
+                reg.ICPConvergenceCriteria(max_iteration=c.cluster_refine_iterations),
+            )  # fmt: skip
+            model_from_scene = np.asarray(result.transformation)
+        return np.linalg.inv(model_from_scene)
+
     def _verify(self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray) -> Found | None:
         """The instance if the refined pose is well supported and contradicts nothing."""
         c = self.config
@@ -433,6 +559,18 @@ class Detector:
             return None
         support = np.unique(index[supported])
         moved = transform_points(pose, template.points)
+        cluster, coverage = -1, 0.0
+        if scene.labels is not None and len(support):
+            owners = scene.labels[support]
+            owners = owners[owners >= 0]
+            if len(owners):
+                label = int(np.bincount(owners).argmax())
+                _, members, extent = self._clusters(scene)[label]
+                if extent <= c.cluster_extent_factor * template.diameter_m:
+                    # Share of the cluster's points on the posed template's surface.
+                    local = transform_points(np.linalg.inv(pose), scene.points[members])
+                    d, _ = template.tree.query(local, distance_upper_bound=1.5 * c.inlier_m, workers=1)
+                    cluster, coverage = label, float(np.isfinite(d).mean())
         return Found(
             template.name,
             pose,
@@ -444,7 +582,25 @@ class Detector:
             moved.min(axis=0),
             moved.max(axis=0),
             support,
+            cluster,
+            coverage,
         )
+
+
+def _choice(found: Found) -> float:
+    """How well an instance explains its cluster: template share supported x cluster share."""
+    return found.fitness * found.coverage
+
+
+def _distinct(poses: np.ndarray, count: int, apart_m: float) -> list[np.ndarray]:
+    """The first ``count`` poses (best first) that differ from the ones before them."""
+    out: list[np.ndarray] = []
+    for pose in poses:
+        if all(np.linalg.norm(pose[:3, 3] - o[:3, 3]) > apart_m or np.trace(pose[:3, :3].T @ o[:3, :3]) < 2.9 for o in out):
+            out.append(pose)
+        if len(out) == count:
+            break
+    return out
 
 
 def scene_width(scene: PreparedScene, config: DetectionConfig) -> int:

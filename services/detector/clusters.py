@@ -1,0 +1,204 @@
+"""A second hypothesis generator: one object per Euclidean cluster of the scene.
+
+The twin's parts stand apart on the table (its builder keeps >= 4 cm between footprints), so
+with the table gone each object is a connected cluster of points. For a cluster and a template
+the candidate poses are
+
+    principal axes  the template's principal frame turned onto the cluster's, centroids aligned,
+                    in all 24 signed axis permutations that are proper rotations
+    resting faces   where the support plane is known: the template lying on each of its stable
+                    faces (convex hull faces the centroid projects into), turned by several yaws,
+                    its lowest point on the plane, centred on the cluster
+
+and a batched, trimmed point-to-point ICP of the cluster onto the template (scene -> model: the
+cluster is part of the model's surface, the model's unseen sides are not in the cluster) ranks
+them; the best few are refined and verified like the Hough generator's poses. Everything is
+batched over hypotheses: no per-point Python loops.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import ConvexHull, cKDTree
+
+__all__ = [
+    "axis_rotations",
+    "batched_icp",
+    "euclidean_clusters",
+    "initial_poses",
+    "rest_rotations",
+]
+
+
+def euclidean_clusters(points: np.ndarray, radius_m: float, min_points: int) -> np.ndarray:
+    """Label (N,) of each point's connected cluster (points closer than ``radius_m`` joined);
+    clusters of fewer than ``min_points`` get -1. Labels are numbered largest first."""
+    n = len(points)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    pairs = cKDTree(points).query_pairs(radius_m, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, labels = connected_components(graph, directed=False)
+    sizes = np.bincount(labels)
+    order = np.argsort(-sizes, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    labels = rank[labels]
+    sizes = sizes[order]
+    return np.where(sizes[labels] >= min_points, labels, -1).astype(np.int64)
+
+
+def axis_rotations() -> np.ndarray:
+    """The 24 signed permutation matrices with determinant +1 (the cube's rotations)."""
+    out = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            m = np.zeros((3, 3))
+            m[np.arange(3), perm] = signs
+            if np.linalg.det(m) > 0:
+                out.append(m)
+    return np.array(out)
+
+
+def principal_frame(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(centroid, axes as columns, largest variance first, right-handed)."""
+    centre = points.mean(axis=0)
+    _, axes = np.linalg.eigh(np.cov((points - centre).T))
+    axes = axes[:, ::-1].copy()
+    if np.linalg.det(axes) < 0:
+        axes[:, 2] *= -1
+    return centre, axes
+
+
+def _rotation_to(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation turning unit vector ``a`` into unit vector ``b``."""
+    v = np.cross(a, b)
+    c = float(np.dot(a, b))
+    if c < -1 + 1e-9:
+        axis = np.cross(a, [1.0, 0.0, 0.0])
+        if np.linalg.norm(axis) < 1e-6:
+            axis = np.cross(a, [0.0, 1.0, 0.0])
+        axis /= np.linalg.norm(axis)
+        return 2 * np.outer(axis, axis) - np.eye(3)
+    k = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + k + k @ k / (1 + c)
+
+
+def rest_rotations(points: np.ndarray, *, max_faces: int = 8, min_area_share: float = 0.02) -> np.ndarray:
+    """Rotations (F, 3, 3) that lay the template on its stable faces (face normal -> -z).
+
+    Faces of the points' convex hull merged by plane; stable when the centroid projects into
+    the face (a template cloud has no mass model: the centroid stands in for it); the largest
+    ``max_faces`` of at least ``min_area_share`` of the hull's area.
+    """
+    hull = ConvexHull(points)
+    centre = points.mean(axis=0)
+    a, b, c = (hull.points[hull.simplices[:, i]] for i in range(3))
+    n_abc = np.cross(b - a, c - a)
+    area = 0.5 * np.linalg.norm(n_abc, axis=1)
+    normals, offsets = hull.equations[:, :3], hull.equations[:, 3]
+    feet = centre - (normals @ centre + offsets)[:, None] * normals
+    inside = np.ones(len(a), dtype=bool)
+    for p, q in ((a, b), (b, c), (c, a)):
+        inside &= np.einsum("ij,ij->i", np.cross(q - p, feet - p), n_abc) >= 0
+    # Merge facets by plane (normals within ~3 deg, offsets within 2 mm).
+    keys = np.c_[np.round(normals * 20), np.round(offsets / 0.002)].astype(np.int64)
+    _, group = np.unique(keys, axis=0, return_inverse=True)
+    group = group.ravel()
+    group_area = np.bincount(group, area)
+    stable = np.bincount(group, inside.astype(float)) > 0
+    group_normal = np.stack([np.bincount(group, normals[:, i] * area) for i in range(3)], axis=1)
+    group_normal /= np.maximum(np.linalg.norm(group_normal, axis=1, keepdims=True), 1e-12)
+    chosen = np.flatnonzero(stable & (group_area >= min_area_share * area.sum()))
+    chosen = chosen[np.argsort(-group_area[chosen])][:max_faces]
+    down = np.array([0.0, 0.0, -1.0])
+    return np.array([_rotation_to(group_normal[g], down) for g in chosen]).reshape(-1, 3, 3)
+
+
+def _yaw(angles: np.ndarray) -> np.ndarray:
+    c, s = np.cos(angles), np.sin(angles)
+    out = np.zeros((len(angles), 3, 3))
+    out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1], out[:, 2, 2] = c, -s, s, c, 1.0
+    return out
+
+
+def initial_poses(
+    cluster: np.ndarray,
+    template: np.ndarray,
+    rests: np.ndarray,
+    *,
+    plane: np.ndarray | None,
+    yaws: int,
+) -> np.ndarray:
+    """Candidate ``scene_from_model`` poses (H, 4, 4) of a template on a cluster (module doc)."""
+    c_centre, c_axes = principal_frame(cluster)
+    t_centre, t_axes = principal_frame(template)
+    rotations = [c_axes @ s @ t_axes.T for s in axis_rotations()]
+    translations = [c_centre - r @ t_centre for r in rotations]
+    if plane is not None and len(rests):
+        up, offset = plane[:3], plane[3]
+        align = _rotation_to(np.array([0.0, 0.0, 1.0]), up)
+        turns = _yaw(np.arange(yaws) * 2 * np.pi / yaws)
+        r = np.einsum("ij,yjk,fkl->yfil", align, turns, rests).reshape(-1, 3, 3)
+        t0 = c_centre - r @ t_centre
+        # Lowest point on the plane: the heights of the posed template along the plane normal.
+        heights = np.einsum("hij,mj->hmi", r, template) @ up  # (H, M)
+        lift = heights.min(axis=1) + t0 @ up + offset
+        rotations += list(r)
+        translations += list(t0 - lift[:, None] * up)
+    poses = np.tile(np.eye(4), (len(rotations), 1, 1))
+    poses[:, :3, :3] = np.array(rotations)
+    poses[:, :3, 3] = np.array(translations)
+    return poses
+
+
+def _kabsch_batched(p: np.ndarray, q: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per hypothesis, the (R, t) minimising sum w |R p + t - q|^2; p, q (H, n, 3), w (H, n)."""
+    total = np.maximum(w.sum(axis=1, keepdims=True), 1e-12)
+    mp = np.einsum("hn,hni->hi", w, p) / total
+    mq = np.einsum("hn,hni->hi", w, q) / total
+    cov = np.einsum("hn,hni,hnj->hij", w, p - mp[:, None], q - mq[:, None])
+    u, _, vt = np.linalg.svd(cov)
+    d = np.sign(np.linalg.det(np.einsum("hji,hkj->hik", vt, u)))
+    fix = np.ones((len(p), 3))
+    fix[:, 2] = d
+    r = np.einsum("hji,hj,hkj->hik", vt, fix, u)
+    return r, mq - np.einsum("hij,hj->hi", r, mp)
+
+
+def batched_icp(
+    poses: np.ndarray,
+    cluster: np.ndarray,
+    tree: cKDTree,
+    model: np.ndarray,
+    *,
+    thresholds: list[float],
+    keep: list[int],
+) -> tuple[np.ndarray, np.ndarray]:
+    """Trimmed point-to-point ICP of the cluster onto the model from every pose at once.
+
+    Iteration ``i`` pairs each cluster point with its nearest model point within
+    ``thresholds[i]`` and keeps the ``keep[i]`` best hypotheses (by the share of cluster
+    points paired) for the next. Returns (poses, share of cluster points within the last
+    threshold), best first.
+    """
+    poses = poses.copy()
+    share = np.zeros(len(poses))
+    for threshold, count in zip(thresholds, keep, strict=True):
+        r, t = poses[:, :3, :3], poses[:, :3, 3]
+        local = np.einsum("hji,hnj->hni", r, cluster[None] - t[:, None])  # R^T (c - t)
+        d, idx = tree.query(local.reshape(-1, 3), distance_upper_bound=threshold, workers=1)
+        d, idx = d.reshape(len(poses), -1), idx.reshape(len(poses), -1)
+        w = np.isfinite(d).astype(float)
+        share = w.mean(axis=1)
+        p = model[np.minimum(idx, len(model) - 1)]
+        r_new, t_new = _kabsch_batched(p, np.broadcast_to(cluster, p.shape), w)
+        ok = w.sum(axis=1) >= 6
+        poses[ok, :3, :3], poses[ok, :3, 3] = r_new[ok], t_new[ok]
+        order = np.argsort(-share, kind="stable")[:count]
+        poses, share = poses[order], share[order]
+    return poses, share
