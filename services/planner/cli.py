@@ -21,11 +21,15 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         "--detections", choices=("detector", "truth"), default="detector",
         help="where object poses come from: the detector (default) or the twin's truth (scores the planner alone)",
     )
+    p.add_argument(
+        "--in-process", action="store_true",
+        help="every service in this process on an in-memory bus (default: a router and a process per service)",
+    )
     p.set_defaults(func=_cmd_demo)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from .demo import run_demo
+    from .demo import DemoError, run_demo
 
     if args.objects < 1:
         log.error("--objects must be >= 1")
@@ -35,7 +39,14 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         sys.stderr.write(line + "\n")
         sys.stderr.flush()
 
-    report = run_demo(seed=args.seed, objects=args.objects, report_path=args.report, say=say, truth=args.detections == "truth")
+    try:
+        report = run_demo(
+            seed=args.seed, objects=args.objects, report_path=args.report, say=say,
+            truth=args.detections == "truth", in_process=args.in_process,
+        )  # fmt: skip
+    except DemoError as error:
+        say(f"demo failed: {error}")
+        return 3
     totals = report["totals"]
     return 0 if totals["placed"] == totals["objects"] else 1
 

@@ -127,12 +127,25 @@ class CellModel:
         return height
 
 
+_CONVEX_CACHE: dict[tuple[tuple[int, ...], bytes], object] = {}
+
+
 def convex_geometry(vertices: np.ndarray) -> object:
-    """A ``coal.Convex`` of the convex hull of ``vertices``."""
+    """A ``coal.Convex`` of the convex hull of ``vertices`` (cached: obstacles come back on rebuilds)."""
+    vertices = np.ascontiguousarray(vertices, dtype=float)
+    key = (vertices.shape, vertices.tobytes())
+    shape = _CONVEX_CACHE.get(key)
+    if shape is None:
+        if len(_CONVEX_CACHE) >= 64:
+            _CONVEX_CACHE.pop(next(iter(_CONVEX_CACHE)))
+        shape = _CONVEX_CACHE[key] = _convex_geometry(vertices)
+    return shape
+
+
+def _convex_geometry(vertices: np.ndarray) -> object:
     import coal
     from scipy.spatial import ConvexHull
 
-    vertices = np.asarray(vertices, dtype=float)
     hull = ConvexHull(vertices)
     points = vertices[hull.vertices]
     hull = ConvexHull(points)
@@ -290,12 +303,7 @@ class CollisionChecker:
                     pairs.append((held_id, robot_id, self.self_margin_m))
         for a, b, _ in pairs:
             geometry.addCollisionPair(pin.CollisionPair(a, b))
-        data = pin.GeometryData(geometry)
-        for index, (_, _, margin) in enumerate(pairs):
-            data.collisionRequests[index].security_margin = margin
-        self.geometry, self.geometry_data = geometry, data
-        # AABB tree broad phase: only pairs whose (margin-inflated) boxes overlap reach GJK.
-        self._broad_phase = pin.BroadPhaseManager_DynamicAABBTreeCollisionManager(self.model.model, geometry, data)
+        self.geometry = geometry
         self._pair_names = [(geometry.geometryObjects[a].name, geometry.geometryObjects[b].name) for a, b, _ in pairs]
         self._held_id = held_id
         self._involves_held = [held_id is not None and held_id in (a, b) for a, b, _ in pairs]
@@ -303,6 +311,8 @@ class CollisionChecker:
         self._pair_kinds = [
             ("held_env" if a == held_id else "env") if b in env_set else "self" for a, b, _ in pairs
         ]
+        self._base_margins = [margin for _, _, margin in pairs]
+        self._states: dict[tuple[str, bool], tuple[object, object]] = {}
         self.set_gripper_width(self.gripper_width_m)
         self.set_mode(self.mode)
 
@@ -312,12 +322,26 @@ class CollisionChecker:
         In contact mode the cell margin shrinks to ``contact_margin_m``, the held object is not
         checked against the cell (it rests on the table as the lift starts and the descent ends)
         and obstacles named ``target`` (the object about to be grasped) are ignored.
+
+        Cheap to call often: each (mode, holding) state has its own ``GeometryData`` and broad
+        phase on the one geometry model, set up on first use after a rebuild; switching picks one.
         """
         if mode not in ("free", "contact"):
             raise ValueError(f"unknown collision mode {mode!r}")
         self.mode = mode
+        key = (mode, self._holding)
+        state = self._states.get(key)
+        if state is None:
+            state = self._states[key] = self._make_state(mode, self._holding)
+        self.geometry_data, self._broad_phase = state
+
+    def _make_state(self, mode: str, holding: bool) -> tuple[object, object]:
+        """GeometryData with the pairs' activity and margins of one (mode, holding) state."""
+        pin = self._pin
+        data = pin.GeometryData(self.geometry)
         for index, (kind, (_, other)) in enumerate(zip(self._pair_kinds, self._pair_names, strict=True)):
-            request = self.geometry_data.collisionRequests[index]
+            request = data.collisionRequests[index]
+            request.security_margin = self._base_margins[index]
             active = True
             if kind == "env":
                 request.security_margin = self.margin_m if mode == "free" else self.contact_margin_m
@@ -325,12 +349,13 @@ class CollisionChecker:
             elif kind == "held_env":
                 request.security_margin = self.margin_m
                 active = mode == "free"
-            if self._involves_held[index] and not self._holding:
+            if self._involves_held[index] and not holding:
                 active = False
-            if active:
-                self.geometry_data.activateCollisionPair(index)
-            else:
-                self.geometry_data.deactivateCollisionPair(index)
+            if not active:
+                data.deactivateCollisionPair(index)
+        # AABB tree broad phase: only pairs whose (margin-inflated) boxes overlap reach GJK.
+        broad_phase = pin.BroadPhaseManager_DynamicAABBTreeCollisionManager(self.model.model, self.geometry, data)
+        return data, broad_phase
 
     # -- queries ---------------------------------------------------------------------------
     def _full_q(self, arm_q: Sequence[float]) -> np.ndarray:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import ClassVar
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -43,3 +44,4 @@ class PlannerSettings(ServiceSettings):
     octree_resolution_m: float = Field(default=0.01, gt=0, le=0.05, description="Voxel size of the cloud obstacle")
     gripper_speed_m_s: float = Field(default=0.15, ge=0.02, le=0.15)
     gripper_force_n: float = Field(default=60.0, ge=20, le=235)
+    dump_dir: Path | None = Field(default=None, description="Save the inputs of failed plans here (diagnostics)")

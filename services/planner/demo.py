@@ -1,13 +1,23 @@
 """``telepick demo``: the operator's whole workflow on the twin, headless, scored on its ground truth.
 
-Every service runs in this process on one :class:`~telepick.bus.InMemoryBus` (the same
-``service.run`` code ``telepick up`` starts, without a router or processes, which keeps it fast
-and free of ports): robot (``sim`` driver, the seed's cell), capture (``sim`` camera), fusion,
-objectdb (a temporary library), detector and planner. Then:
+By default every service but the planner runs in a process of its own, as ``telepick up`` runs
+them: a Zenoh router in this process on a free loopback port, and ``python -m telepick.cli run
+<service> --connect <endpoint>`` children (robot with the ``sim`` driver and the seed's cell,
+objectdb on a temporary library, fusion, the detector, and capture during the scan), each
+configured by its ``TELEPICK_<SERVICE>_*`` variables. The planner and this orchestration run
+here on a :class:`~telepick.bus.ZenohBus`. Separate processes keep the robot's 500 Hz control
+loop clear of the GIL while fusion, the detector and the planner compute. Children are stopped
+whatever happens (``finally``, ``atexit``, and they die with this process); one that exits on
+its own ends the demo with its exit code and the last lines of its log.
 
-1. the templates of the twin's objects go into objectdb;
+``--in-process`` runs every service in this process on one :class:`~telepick.bus.InMemoryBus`
+instead (no router, no ports: for tests; the robot's control loop then shares the GIL).
+
+1. the templates of the twin's objects go into objectdb (the planner computes their grasps as
+   objectdb announces them, before the clock starts);
 2. **scan**: the robot drives the default scan path while capture renders and fusion fuses;
-3. **mesh**: fusion's Screened Poisson of the model; **detect**: ``detector/initialize``;
+3. **mesh**: fusion's Screened Poisson of the model; **detect**: ``detector/initialize``
+   (``--detections truth``: the twin's true poses instead, which scores the planner alone);
 4. for every object: **pick** it by its detected instance, **place** it at a free target on the
    table (chosen on the cell model), and check in ``sim/world`` where it really lies.
 
@@ -20,27 +30,41 @@ object released at its target), plus totals.
 from __future__ import annotations
 
 import asyncio
+import atexit
 import contextlib
 import json
 import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
 import tempfile
 import time
 from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from telepick import keys
-from telepick.bus import InMemoryBus
+from telepick.bus import Bus, InMemoryBus
 from telepick.messages import Detections, ObjectTemplate, PointCloud
 from telepick.messages.detector import DetectRequest
 from telepick.messages.planner import PickRequest, PlaceRequest, PlanProgress
 from telepick.messages.robot_sim import World
 
-__all__ = ["choose_target", "pose_errors", "run_demo"]
+__all__ = ["DemoError", "choose_target", "pose_errors", "run_demo"]
 
 log = logging.getLogger("telepick.demo")
+
+STOP_GRACE_S = 8.0
+START_TIMEOUT_S = 90.0  # a child imports open3d and friends on a busy machine
+
+
+class DemoError(Exception):
+    """The demo cannot go on (a service died or never came up); the message says which and why."""
 
 
 def pose_errors(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
@@ -78,13 +102,13 @@ def choose_target(
     return None
 
 
-async def _first(bus: InMemoryBus, key: str, model: type, **kwargs: Any) -> Any:
+async def _first(bus: Bus, key: str, model: type, **kwargs: Any) -> Any:
     async for reply in bus.query(key, model, **kwargs):
         return reply
     return None
 
 
-async def _request(bus: InMemoryBus, key: str, payload: Any, timeout_s: float, say: Callable[[str], None]) -> PlanProgress | None:
+async def _request(bus: Bus, key: str, payload: Any, timeout_s: float, say: Callable[[str], None]) -> PlanProgress | None:
     last = None
     async for progress in bus.query(key, PlanProgress, payload=payload, timeout_s=timeout_s):
         last = progress
@@ -124,137 +148,444 @@ def _truth_detections(bodies: list, stamp_nanos: int) -> Detections:
     return Detections(stamp_nanos=stamp_nanos, model_stamp_nanos=stamp_nanos, detections=items)
 
 
-async def _demo(seed: int, objects: int, say: Callable[[str], None], workdir: Path, truth: bool = False) -> dict:
-    from telepick.capture import service as capture_service
-    from telepick.capture.config import CaptureSettings
-    from telepick.detector import service as detector_service
-    from telepick.detector.config import DetectorSettings
-    from telepick.fusion import service as fusion_service
-    from telepick.fusion.config import FusionSettings
-    from telepick.objectdb import service as objectdb_service
-    from telepick.objectdb.config import ObjectDbSettings
-    from telepick.objectdb.files import template_from_file
-    from telepick.robot import service as robot_service
-    from telepick.robot.assets import asset_path
-    from telepick.robot.cli import run_scan
-    from telepick.robot.config import RobotSettings
+class _Services:
+    """Where the services run: started, the capture switched on for the scan, all stopped."""
 
-    from . import service as planner_service
-    from .config import PlannerSettings
+    async def start(self) -> Bus:
+        raise NotImplementedError
 
-    bus = InMemoryBus()
-    robot = RobotSettings()
-    robot = robot.model_copy(update={"sim": robot.sim.model_copy(update={"world": robot.sim.world.model_copy(update={"seed": seed, "object_count": objects})})})
-    tasks: dict[str, asyncio.Task] = {}
+    async def start_capture(self) -> None:
+        raise NotImplementedError
 
-    def start(name: str, coro: Awaitable[None]) -> None:
-        tasks[name] = asyncio.create_task(coro, name=name)  # type: ignore[arg-type]
+    async def stop_capture(self) -> None:
+        raise NotImplementedError
 
-    start("robot", robot_service.run(robot, bus))
-    start("objectdb", objectdb_service.run(ObjectDbSettings(database_path=workdir / "objects.sqlite"), bus))
-    start("fusion", fusion_service.run(FusionSettings(), bus))
-    if not truth:
-        start("detector", detector_service.run(DetectorSettings(detect_on_new_model=False), bus))
-    start("planner", planner_service.run(PlannerSettings(), bus))
-    report: dict[str, Any] = {"seed": seed, "detections": "truth" if truth else "detector", "objects": []}
-    try:
-        world = await bus.subscribe(keys.sim_world(bus.cell), World).next(timeout_s=20.0)
-        bodies = [b for b in world.bodies if not b.static]
-        names = sorted({b.mesh.rsplit("/", 1)[-1].removesuffix(".ply") for b in bodies})
-        say(f"twin: seed {seed}, {len(bodies)} objects ({', '.join(b.name for b in bodies)})")
-        for name in names:
-            template = template_from_file(name, asset_path(f"objects/{name}.ply"), stamp_nanos=time.time_ns())
-            await _first(bus, keys.objectdb_object(bus.cell, name), ObjectTemplate, payload=template, timeout_s=20.0)
-        say(f"objectdb: {len(names)} templates stored")
-        # Scan: the camera streams while the robot drives the scan path.
-        started = time.perf_counter()
-        start("capture", capture_service.run(CaptureSettings(), bus))
-        await run_scan(bus, speed=0.25, timeout_s=20.0)
-        tasks.pop("capture").cancel()
-        await asyncio.sleep(0.5)
-        cloud = await _first(bus, keys.fusion_cloud(bus.cell), PointCloud, timeout_s=60.0)
-        say(f"scan + fusion: {len(cloud.points)} points in {time.perf_counter() - started:.1f} s")
-        report["scan_s"] = round(time.perf_counter() - started, 2)
-        started = time.perf_counter()
-        try:
-            from telepick.messages import Mesh
+    async def stop(self) -> None:
+        raise NotImplementedError
 
-            mesh = await _first(bus, keys.fusion_mesh(bus.cell), Mesh, timeout_s=120.0)
-            say(f"mesh: {len(mesh.triangles)} triangles in {time.perf_counter() - started:.1f} s")
-        except Exception as error:  # the mesh is for the operator; the pick does not need it
-            say(f"mesh failed: {error}")
-        started = time.perf_counter()
-        if truth:
-            detections = _truth_detections(bodies, time.time_ns())
 
-            async def latest(request: Any) -> Detections:
-                return detections
+@dataclass
+class _InProcess(_Services):
+    """Every service a task on one InMemoryBus (``--in-process``)."""
 
-            bus.serve(keys.detector_detections(bus.cell), latest)
-        else:
-            detections = await _first(
-                bus, keys.detector_initialize(bus.cell), Detections, payload=DetectRequest(stamp_nanos=time.time_ns()), timeout_s=600.0
-            )
-        report["detect_s"] = round(time.perf_counter() - started, 2)
-        say(f"detect: {len(detections.detections)} instances in {report['detect_s']:.1f} s")
-        occupied = np.asarray(cloud.points, dtype=float)
-        occupied = occupied[occupied[:, 2] > 0.41][:, :2]
-        rng = np.random.default_rng(seed)
-        used: set[str] = set()
-        placed_xy: list[np.ndarray] = []
-        for body in bodies:
-            truth = np.asarray(body.world_from_body, dtype=float)
-            name = body.mesh.rsplit("/", 1)[-1].removesuffix(".ply")
-            entry: dict[str, Any] = {"name": body.name, "detect_error_mm": None, "detect_error_deg": None, "picked": False,
-                                     "placed_error_mm": None, "robot_time_s": 0.0, "compute_time_s": 0.0, "handling_time_s": None}  # fmt: skip
-            report["objects"].append(entry)
-            detection = _match(detections, name, truth, used)
-            if detection is None:
-                entry["error"] = "not detected"
-                say(f"{body.name}: not detected")
-                continue
-            used.add(detection.instance_id)
-            mm, deg = pose_errors(np.asarray(detection.world_from_object), truth)
-            entry["detect_error_mm"], entry["detect_error_deg"] = round(mm, 2), round(deg, 2)
-            say(f"{body.name}: detected as {detection.instance_id} ({mm:.1f} mm, {deg:.1f} deg off)")
-            handling_start = time.perf_counter()
-            pick = await _request(bus, keys.planner_pick(bus.cell), PickRequest(stamp_nanos=time.time_ns(), instance_id=detection.instance_id), 120.0, say)
-            if pick is None or pick.state != "succeeded":
-                entry["error"] = "pick: " + (pick.message if pick else "no reply")
-                continue
-            entry["picked"] = True
-            # A free target, away from the object's old place and from earlier targets.
-            extent = np.asarray(detection.bbox_max_m) - np.asarray(detection.bbox_min_m)
-            radius = float(np.linalg.norm(extent[:2]) / 2)
-            own = np.linalg.norm(occupied - truth[:2, 3], axis=1) > radius + 0.02
-            xy = choose_target(occupied[own], radius_m=radius, avoid_xy=[truth[:2, 3], *placed_xy], rng=rng)
-            if xy is None:
-                entry["error"] = "no free target on the table"
-                continue
-            placed_xy.append(xy)
-            target = np.array([xy[0], xy[1], 0.40])
-            place = await _request(bus, keys.planner_place(bus.cell), PlaceRequest(stamp_nanos=time.time_ns(), target_in_world=target), 120.0, say)
-            entry["robot_time_s"] = round(pick.robot_time_s + (place.robot_time_s if place else 0.0), 2)
-            entry["compute_time_s"] = round(pick.compute_time_s + (place.compute_time_s if place else 0.0), 2)
-            if place is None or place.state != "succeeded":
-                entry["error"] = "place: " + (place.message if place else "no reply")
-                continue
-            entry["handling_time_s"] = round(time.perf_counter() - handling_start, 2)
-            await asyncio.sleep(0.3)
-            now = await bus.subscribe(keys.sim_world(bus.cell), World).next(timeout_s=5.0)
-            lying = next(b for b in now.bodies if b.name == body.name)
-            expected = np.asarray(place.world_from_object)
-            error_mm = float(np.linalg.norm(np.asarray(lying.world_from_body)[:3, 3] - expected[:3, 3]) * 1000)
-            entry["placed_error_mm"] = round(error_mm, 2)
-            entry["target_in_world"] = [round(float(v), 4) for v in target]
-            occupied = np.vstack([occupied, xy[None]])
-            say(f"{body.name}: placed {error_mm:.1f} mm from its target; handled in {entry['handling_time_s']:.1f} s "
-                f"(robot {entry['robot_time_s']:.1f} s, compute {entry['compute_time_s']:.1f} s)")  # fmt: skip
-    finally:
-        for task in tasks.values():
+    seed: int
+    objects: int
+    workdir: Path
+    truth: bool
+    bus: InMemoryBus = field(default_factory=InMemoryBus)
+    tasks: dict[str, asyncio.Task] = field(default_factory=dict)
+
+    def _start(self, name: str, coro: Awaitable[None]) -> None:
+        self.tasks[name] = asyncio.create_task(coro, name=name)  # type: ignore[arg-type]
+
+    async def start(self) -> Bus:
+        from telepick.detector import service as detector_service
+        from telepick.detector.config import DetectorSettings
+        from telepick.fusion import service as fusion_service
+        from telepick.fusion.config import FusionSettings
+        from telepick.objectdb import service as objectdb_service
+        from telepick.objectdb.config import ObjectDbSettings
+        from telepick.robot import service as robot_service
+        from telepick.robot.config import RobotSettings
+
+        from . import service as planner_service
+        from .config import PlannerSettings
+
+        robot = RobotSettings()
+        world = robot.sim.world.model_copy(update={"seed": self.seed, "object_count": self.objects})
+        robot = robot.model_copy(update={"sim": robot.sim.model_copy(update={"world": world})})
+        self._start("robot", robot_service.run(robot, self.bus))
+        self._start("objectdb", objectdb_service.run(ObjectDbSettings(database_path=self.workdir / "objects.sqlite"), self.bus))
+        self._start("fusion", fusion_service.run(FusionSettings(), self.bus))
+        if not self.truth:
+            self._start("detector", detector_service.run(DetectorSettings(detect_on_new_model=False), self.bus))
+        self._start("planner", planner_service.run(PlannerSettings(), self.bus))
+        await asyncio.sleep(0)
+        return self.bus
+
+    async def start_capture(self) -> None:
+        from telepick.capture import service as capture_service
+        from telepick.capture.config import CaptureSettings
+
+        self._start("capture", capture_service.run(CaptureSettings(), self.bus))
+
+    async def stop_capture(self) -> None:
+        task = self.tasks.pop("capture", None)
+        if task is not None:
+            task.cancel()
+            with contextlib.suppress(BaseException):
+                await task
+
+    async def stop(self) -> None:
+        for task in self.tasks.values():
             task.cancel()
         with contextlib.suppress(Exception):
-            await asyncio.wait_for(asyncio.gather(*tasks.values(), return_exceptions=True), 10.0)
+            await asyncio.wait_for(asyncio.gather(*self.tasks.values(), return_exceptions=True), 10.0)
+
+
+def free_endpoint() -> str:
+    """A loopback TCP endpoint nobody listens on now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{probe.getsockname()[1]}"
+
+
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
+    """Linux: the child gets SIGTERM when the demo process dies, however it dies."""
+    if _PRCTL is not None:
+        _PRCTL(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+def _load_prctl() -> Any:
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        import ctypes
+
+        return ctypes.CDLL("libc.so.6", use_errno=True).prctl
+    except OSError:
+        return None
+
+
+_PRCTL = _load_prctl()
+
+
+@dataclass
+class _Child:
+    name: str
+    env: dict[str, str]
+    log_path: Path
+    process: subprocess.Popen[bytes] | None = None
+    stopping: bool = False
+
+    def tail(self, lines: int = 15) -> str:
+        try:
+            text = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return "(no log)"
+        return "\n".join(text[-lines:])
+
+
+@dataclass
+class _Processes(_Services):
+    """A router here and each service a child process (the default)."""
+
+    seed: int
+    objects: int
+    workdir: Path
+    truth: bool
+    say: Callable[[str], None]
+    endpoint: str = field(default_factory=free_endpoint)
+    children: dict[str, _Child] = field(default_factory=dict)
+    router: Any = None
+    bus: Any = None
+    planner: asyncio.Task | None = None
+    died: _Child | None = None
+
+    def _env(self, name: str) -> dict[str, str]:
+        env = {k: v for k, v in os.environ.items() if not k.startswith(("TELEPICK_TLS_", "ZENOH_CONFIG"))}
+        env["TELEPICK_CONNECT"] = self.endpoint
+        env["PYTHONUNBUFFERED"] = "1"
+        extra = {
+            "robot": {"TELEPICK_ROBOT_DRIVER": "sim", "TELEPICK_ROBOT_SIM__WORLD__SEED": str(self.seed),
+                      "TELEPICK_ROBOT_SIM__WORLD__OBJECT_COUNT": str(self.objects)},
+            "objectdb": {"TELEPICK_OBJECTDB_DATABASE_PATH": str(self.workdir / "objects.sqlite")},
+            "detector": {"TELEPICK_DETECTOR_DETECT_ON_NEW_MODEL": "false"},
+            "capture": {"TELEPICK_CAPTURE_SOURCE": "sim"},
+        }  # fmt: skip
+        env.update(extra.get(name, {}))
+        return env
+
+    def _spawn(self, name: str) -> _Child:
+        child = _Child(name, self._env(name), self.workdir / f"{name}.log")
+        command = [sys.executable, "-m", "telepick.cli", "run", name, "--connect", self.endpoint]
+        with open(child.log_path, "ab") as out:
+            child.process = subprocess.Popen(
+                command, env=child.env, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
+                preexec_fn=_die_with_parent if _PRCTL is not None else None,  # noqa: PLW1509
+            )  # fmt: skip
+        self.children[name] = child
+        _LIVE.add(self)
+        log.info("started %s (pid %d), log %s", name, child.process.pid, child.log_path)
+        return child
+
+    def check(self) -> None:
+        """DemoError if a child exited that was not asked to."""
+        for child in self.children.values():
+            if child.process is not None and not child.stopping and child.process.poll() is not None:
+                self.died = child
+                raise DemoError(
+                    f"the {child.name} service exited with code {child.process.returncode}; "
+                    f"the last lines of its log:\n{child.tail()}"
+                )
+
+    async def _wait_alive(self, names: list[str]) -> None:
+        deadline = time.monotonic() + START_TIMEOUT_S
+        wanted = {keys.health(self.bus.cell, n) for n in names}
+        while True:
+            self.check()
+            alive = set(await self.bus.alive(keys.health(self.bus.cell, "*"), timeout_s=1.0))
+            if wanted <= alive:
+                return
+            if time.monotonic() > deadline:
+                missing = ", ".join(sorted(k.rsplit("/", 1)[-1] for k in wanted - alive))
+                raise DemoError(f"not up within {START_TIMEOUT_S:.0f} s: {missing}")
+            await asyncio.sleep(0.3)
+
+    async def start(self) -> Bus:
+        from telepick.bus import ZenohBus
+        from telepick.config import BusSettings
+        from telepick.router import open_router
+
+        from . import service as planner_service
+        from .config import PlannerSettings
+
+        self.router = open_router([self.endpoint])
+        self.say(f"router on {self.endpoint}; services in processes of their own (logs in {self.workdir})")
+        names = ["robot", "objectdb", "fusion"] + ([] if self.truth else ["detector"])
+        for name in names:
+            self._spawn(name)
+        self.bus = ZenohBus.open(BusSettings(connect=[self.endpoint], tls=None))
+        self.planner = asyncio.create_task(planner_service.run(PlannerSettings(), self.bus), name="planner")
+        started = time.perf_counter()
+        await self._wait_alive(names)
+        self.say(f"services up in {time.perf_counter() - started:.1f} s: {', '.join(names)} (+ planner here)")
+        return self.bus
+
+    async def start_capture(self) -> None:
+        self._spawn("capture")
+        await self._wait_alive(["capture"])
+
+    async def stop_capture(self) -> None:
+        child = self.children.get("capture")
+        if child is not None:
+            await asyncio.to_thread(_stop_children, [child])
+
+    async def stop(self) -> None:
+        if self.planner is not None:
+            self.planner.cancel()
+            with contextlib.suppress(BaseException):
+                await asyncio.wait_for(self.planner, 5.0)
+        self.close()
+
+    def warnings(self, limit: int = 20) -> dict[str, list[str]]:
+        """Each child's WARNING and ERROR log lines (the last ``limit``), e.g. a late control loop."""
+        out: dict[str, list[str]] = {}
+        for name, child in self.children.items():
+            try:
+                lines = child.log_path.read_text(errors="replace").splitlines()
+            except OSError:
+                continue
+            found = [line for line in lines if " WARNING " in line or " ERROR " in line]
+            if found:
+                out[name] = found[-limit:]
+        return out
+
+    def count(self, name: str, text: str) -> int:
+        """Lines of a child's log that contain ``text``."""
+        child = self.children.get(name)
+        try:
+            return 0 if child is None else sum(text in line for line in child.log_path.read_text(errors="replace").splitlines())
+        except OSError:
+            return 0
+
+    def close(self) -> None:
+        """Stop every child, close the bus and the router (idempotent, also run at exit)."""
+        _stop_children(list(self.children.values()))
+        if self.bus is not None:
+            with contextlib.suppress(Exception):
+                self.bus.close_now()
+            self.bus = None
+        if self.router is not None:
+            with contextlib.suppress(Exception):
+                self.router.close()
+            self.router = None
+        _LIVE.discard(self)
+
+    def __hash__(self) -> int:
+        return id(self)
+
+
+_LIVE: set[_Processes] = set()
+
+
+def _stop_children(children: list[_Child]) -> None:
+    """SIGTERM, a grace period, then SIGKILL."""
+    running = [c for c in children if c.process is not None and c.process.poll() is None]
+    for child in children:
+        child.stopping = True
+    for child in running:
+        with contextlib.suppress(ProcessLookupError):
+            child.process.send_signal(signal.SIGTERM)  # type: ignore[union-attr]
+    deadline = time.monotonic() + STOP_GRACE_S
+    for child in running:
+        try:
+            child.process.wait(max(0.1, deadline - time.monotonic()))  # type: ignore[union-attr]
+        except subprocess.TimeoutExpired:
+            log.warning("%s did not stop in %.0f s: killing it", child.name, STOP_GRACE_S)
+            child.process.kill()  # type: ignore[union-attr]
+            child.process.wait()  # type: ignore[union-attr]
+
+
+def _terminate(signum: int, frame: object) -> None:
+    raise SystemExit(128 + signum)
+
+
+@atexit.register
+def _stop_all_at_exit() -> None:
+    for services in list(_LIVE):
+        services.close()
+
+
+async def _watch(services: _Services, main: asyncio.Task) -> None:
+    """Cancel ``main`` as soon as a child process dies (its reason is raised by the caller)."""
+    if not isinstance(services, _Processes):
+        return
+    while not main.done():
+        try:
+            services.check()
+        except DemoError:
+            main.cancel()
+            return
+        await asyncio.sleep(0.5)
+
+
+async def _demo(
+    seed: int, objects: int, say: Callable[[str], None], workdir: Path, truth: bool = False, in_process: bool = False
+) -> dict:
+    services: _Services = (
+        _InProcess(seed, objects, workdir, truth) if in_process else _Processes(seed, objects, workdir, truth, say)
+    )
+    try:
+        bus = await services.start()
+        main = asyncio.create_task(_workflow(bus, services, seed, say, truth))
+        watcher = asyncio.create_task(_watch(services, main))
+        try:
+            report = await main
+            await services.stop()
+            if isinstance(services, _Processes):
+                report["service_warnings"] = services.warnings()
+                behind = services.count("robot", "control loop fell")
+                report["robot_loop_fell_behind"] = behind
+                say(f"robot control loop (own process): fell behind {behind} times")
+            return report
+        except BaseException as error:
+            if isinstance(services, _Processes):
+                if services.died is None:
+                    with contextlib.suppress(DemoError):
+                        services.check()  # a failure that a dying child caused says so
+                child = services.died
+                if child is not None:
+                    raise DemoError(
+                        f"the {child.name} service exited with code {child.process.returncode if child.process else '?'}; "
+                        f"the last lines of its log:\n{child.tail()}"
+                    ) from (None if isinstance(error, asyncio.CancelledError) else error)
+            raise
+        finally:
+            watcher.cancel()
+    finally:
+        await services.stop()
+
+
+async def _workflow(bus: Bus, services: _Services, seed: int, say: Callable[[str], None], truth: bool) -> dict:
+    from telepick.objectdb.files import template_from_file
+    from telepick.robot.assets import asset_path
+    from telepick.robot.cli import run_scan
+
+    report: dict[str, Any] = {"seed": seed, "detections": "truth" if truth else "detector", "objects": []}
+    world = await bus.subscribe(keys.sim_world(bus.cell), World).next(timeout_s=20.0)
+    bodies = [b for b in world.bodies if not b.static]
+    names = sorted({b.mesh.rsplit("/", 1)[-1].removesuffix(".ply") for b in bodies})
+    say(f"twin: seed {seed}, {len(bodies)} objects ({', '.join(b.name for b in bodies)})")
+    for name in names:
+        template = template_from_file(name, asset_path(f"objects/{name}.ply"), stamp_nanos=time.time_ns())
+        await _first(bus, keys.objectdb_object(bus.cell, name), ObjectTemplate, payload=template, timeout_s=20.0)
+    say(f"objectdb: {len(names)} templates stored")
+    # Scan: the camera streams while the robot drives the scan path.
+    started = time.perf_counter()
+    await services.start_capture()
+    await run_scan(bus, speed=0.25, timeout_s=20.0)
+    await services.stop_capture()
+    await asyncio.sleep(0.5)
+    cloud = await _first(bus, keys.fusion_cloud(bus.cell), PointCloud, timeout_s=60.0)
+    say(f"scan + fusion: {len(cloud.points)} points in {time.perf_counter() - started:.1f} s")
+    report["scan_s"] = round(time.perf_counter() - started, 2)
+    started = time.perf_counter()
+    try:
+        from telepick.messages import Mesh
+
+        mesh = await _first(bus, keys.fusion_mesh(bus.cell), Mesh, timeout_s=120.0)
+        say(f"mesh: {len(mesh.triangles)} triangles in {time.perf_counter() - started:.1f} s")
+    except Exception as error:  # the mesh is for the operator; the pick does not need it
+        say(f"mesh failed: {error}")
+    started = time.perf_counter()
+    if truth:
+        detections = _truth_detections(bodies, time.time_ns())
+
+        async def latest(request: Any) -> Detections:
+            return detections
+
+        bus.serve(keys.detector_detections(bus.cell), latest)
+    else:
+        detections = await _first(
+            bus, keys.detector_initialize(bus.cell), Detections, payload=DetectRequest(stamp_nanos=time.time_ns()), timeout_s=600.0
+        )
+    report["detect_s"] = round(time.perf_counter() - started, 2)
+    say(f"detect: {len(detections.detections)} instances in {report['detect_s']:.1f} s")
+    occupied = np.asarray(cloud.points, dtype=float)
+    occupied = occupied[occupied[:, 2] > 0.41][:, :2]
+    rng = np.random.default_rng(seed)
+    used: set[str] = set()
+    placed_xy: list[np.ndarray] = []
+    for body in bodies:
+        truth = np.asarray(body.world_from_body, dtype=float)
+        name = body.mesh.rsplit("/", 1)[-1].removesuffix(".ply")
+        entry: dict[str, Any] = {"name": body.name, "detect_error_mm": None, "detect_error_deg": None, "picked": False,
+                                 "placed_error_mm": None, "robot_time_s": 0.0, "compute_time_s": 0.0, "handling_time_s": None}  # fmt: skip
+        report["objects"].append(entry)
+        detection = _match(detections, name, truth, used)
+        if detection is None:
+            entry["error"] = "not detected"
+            say(f"{body.name}: not detected")
+            continue
+        used.add(detection.instance_id)
+        mm, deg = pose_errors(np.asarray(detection.world_from_object), truth)
+        entry["detect_error_mm"], entry["detect_error_deg"] = round(mm, 2), round(deg, 2)
+        say(f"{body.name}: detected as {detection.instance_id} ({mm:.1f} mm, {deg:.1f} deg off)")
+        handling_start = time.perf_counter()
+        pick = await _request(bus, keys.planner_pick(bus.cell), PickRequest(stamp_nanos=time.time_ns(), instance_id=detection.instance_id), 120.0, say)
+        if pick is None or pick.state != "succeeded":
+            entry["error"] = "pick: " + (pick.message if pick else "no reply")
+            continue
+        entry["picked"] = True
+        # A free target, away from the object's old place and from earlier targets.
+        extent = np.asarray(detection.bbox_max_m) - np.asarray(detection.bbox_min_m)
+        radius = float(np.linalg.norm(extent[:2]) / 2)
+        own = np.linalg.norm(occupied - truth[:2, 3], axis=1) > radius + 0.02
+        xy = choose_target(occupied[own], radius_m=radius, avoid_xy=[truth[:2, 3], *placed_xy], rng=rng)
+        if xy is None:
+            entry["error"] = "no free target on the table"
+            continue
+        placed_xy.append(xy)
+        target = np.array([xy[0], xy[1], 0.40])
+        place = await _request(bus, keys.planner_place(bus.cell), PlaceRequest(stamp_nanos=time.time_ns(), target_in_world=target), 120.0, say)
+        entry["robot_time_s"] = round(pick.robot_time_s + (place.robot_time_s if place else 0.0), 2)
+        entry["compute_time_s"] = round(pick.compute_time_s + (place.compute_time_s if place else 0.0), 2)
+        if place is None or place.state != "succeeded":
+            entry["error"] = "place: " + (place.message if place else "no reply")
+            continue
+        entry["handling_time_s"] = round(time.perf_counter() - handling_start, 2)
+        await asyncio.sleep(0.3)
+        now = await bus.subscribe(keys.sim_world(bus.cell), World).next(timeout_s=5.0)
+        lying = next(b for b in now.bodies if b.name == body.name)
+        expected = np.asarray(place.world_from_object)
+        error_mm = float(np.linalg.norm(np.asarray(lying.world_from_body)[:3, 3] - expected[:3, 3]) * 1000)
+        entry["placed_error_mm"] = round(error_mm, 2)
+        entry["placed_offset_mm"] = [round(float(v), 1) for v in (np.asarray(lying.world_from_body)[:3, 3] - expected[:3, 3]) * 1000]
+        entry["target_in_world"] = [round(float(v), 4) for v in target]
+        occupied = np.vstack([occupied, xy[None]])
+        say(f"{body.name}: placed {error_mm:.1f} mm from its target; handled in {entry['handling_time_s']:.1f} s "
+            f"(robot {entry['robot_time_s']:.1f} s, compute {entry['compute_time_s']:.1f} s)")  # fmt: skip
     entries = report["objects"]
     placed = [e for e in entries if e["placed_error_mm"] is not None]
     handling = [e["handling_time_s"] for e in entries if e["handling_time_s"] is not None]
@@ -272,11 +603,28 @@ async def _demo(seed: int, objects: int, say: Callable[[str], None], workdir: Pa
 
 
 def run_demo(
-    *, seed: int = 0, objects: int = 3, report_path: Path | None = None, say: Callable[[str], None] = print, truth: bool = False
+    *,
+    seed: int = 0,
+    objects: int = 3,
+    report_path: Path | None = None,
+    say: Callable[[str], None] = print,
+    truth: bool = False,
+    in_process: bool = False,
 ) -> dict:
-    """Run the demo; returns (and writes, if asked) the report. ``truth``: true poses as detections."""
-    with tempfile.TemporaryDirectory(prefix="telepick-demo-") as workdir:
-        report = asyncio.run(_demo(seed, objects, say, Path(workdir), truth))
+    """Run the demo; returns (and writes, if asked) the report. ``truth``: true poses as detections.
+
+    ``in_process``: every service on one InMemoryBus in this process (else processes and a
+    router). DemoError when a service dies or does not come up.
+    """
+    previous = signal.getsignal(signal.SIGTERM)
+    if previous is signal.SIG_DFL:  # SIGTERM ends the demo through its finally (children stopped)
+        signal.signal(signal.SIGTERM, _terminate)
+    try:
+        with tempfile.TemporaryDirectory(prefix="telepick-demo-") as workdir:
+            report = asyncio.run(_demo(seed, objects, say, Path(workdir), truth, in_process))
+    finally:
+        if previous is signal.SIG_DFL:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
     totals = report["totals"]
     say(f"done: {totals['placed_within_10_mm']}/{totals['objects']} placed within 10 mm, "
         f"median handling {totals['median_handling_time_s']} s")  # fmt: skip

@@ -19,7 +19,7 @@ import numpy as np
 
 from telepick.robot.kinematics import DH_A, DH_ALPHA, DH_D, JointLimits, RobotModel, ur5e_limits
 
-__all__ = ["IkSolver", "analytic_solutions", "nearest_turn"]
+__all__ = ["IkSolver", "analytic_solutions", "analytic_solutions_batch", "nearest_turn", "nearest_turn_batch"]
 
 # base_link = the DH base turned half a turn about z (see telepick.robot.kinematics).
 _BASE_LINK_FROM_DH_BASE = np.diag([-1.0, -1.0, 1.0, 1.0])
@@ -102,6 +102,113 @@ def nearest_turn(q: np.ndarray, near: np.ndarray, limits: JointLimits) -> np.nda
     return q
 
 
+def _dh_batch(theta: np.ndarray, d: float, a: float, alpha: float) -> np.ndarray:
+    """:func:`_dh` for an array of angles: shape ``theta.shape + (4, 4)``."""
+    ct, st = np.cos(theta), np.sin(theta)
+    ca, sa = np.cos(alpha), np.sin(alpha)
+    out = np.zeros((*np.shape(theta), 4, 4))
+    out[..., 0, 0], out[..., 0, 1], out[..., 0, 2], out[..., 0, 3] = ct, -st * ca, st * sa, a * ct
+    out[..., 1, 0], out[..., 1, 1], out[..., 1, 2], out[..., 1, 3] = st, ct * ca, -ct * sa, a * st
+    out[..., 2, 1], out[..., 2, 2], out[..., 2, 3] = sa, ca, d
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def _rigid_inverse(t: np.ndarray) -> np.ndarray:
+    """Inverse of rigid transforms (``...x4x4``) without a general matrix inverse."""
+    out = np.zeros_like(t)
+    rotation_t = np.swapaxes(t[..., :3, :3], -1, -2)
+    out[..., :3, :3] = rotation_t
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", rotation_t, t[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def dh_forward_batch(q: np.ndarray) -> np.ndarray:
+    """DH flange poses (``...x4x4``, DH base frame) of joint vectors ``...x6``."""
+    q = np.asarray(q, dtype=float)
+    pose = _dh_batch(q[..., 0], DH_D[0], DH_A[0], DH_ALPHA[0])
+    for j in range(1, 6):
+        pose = pose @ _dh_batch(q[..., j], DH_D[j], DH_A[j], DH_ALPHA[j])
+    return pose
+
+
+def analytic_solutions_batch(dh_base_from_flange: np.ndarray, *, q6_default: float | np.ndarray = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`analytic_solutions` for ``N`` poses at once: ``(N x 8 x 6 angles, N x 8 valid)``.
+
+    Branch ``k = 4 * shoulder + 2 * wrist + elbow`` in the order :func:`analytic_solutions` lists
+    them (it drops the invalid ones, this marks them), so a branch index means the same arm
+    posture for every pose: what straight TCP lines need to stay on one branch.
+    """
+    t = np.asarray(dh_base_from_flange, dtype=float).reshape(-1, 4, 4)
+    n = len(t)
+    d1, d4, d5, d6 = DH_D[0], DH_D[3], DH_D[4], DH_D[5]
+    a2, a3 = DH_A[1], DH_A[2]
+    p05 = t[:, :3, 3] - d6 * t[:, :3, 2]
+    radius = np.hypot(p05[:, 0], p05[:, 1])
+    reach = radius >= abs(d4)
+    psi = np.arctan2(p05[:, 1], p05[:, 0])
+    phi = np.arccos(np.clip(d4 / np.maximum(radius, 1e-12), -1.0, 1.0))
+    q1 = np.stack([psi + phi + np.pi / 2, psi - phi + np.pi / 2], axis=1)  # N x 2
+    s1, c1 = np.sin(q1), np.cos(q1)
+    cos5 = (t[:, 0, 3, None] * s1 - t[:, 1, 3, None] * c1 - d4) / d6
+    ok5 = np.abs(cos5) <= 1.0 + 1e-9
+    acos5 = np.arccos(np.clip(cos5, -1.0, 1.0))
+    q5 = np.stack([acos5, -acos5], axis=2)  # N x 2 x 2
+    s5 = np.sin(q5)
+    # inv(t)[1,0] = t[0,1], inv(t)[1,1] = t[1,1], inv(t)[0,0] = t[0,0], inv(t)[0,1] = t[1,0]
+    s1b, c1b = s1[:, :, None], c1[:, :, None]
+    safe = np.where(np.abs(s5) < 1e-8, 1.0, s5)
+    y = (-t[:, 0, 1, None, None] * s1b + t[:, 1, 1, None, None] * c1b) / safe
+    x = (t[:, 0, 0, None, None] * s1b - t[:, 1, 0, None, None] * c1b) / safe
+    default = np.broadcast_to(np.asarray(q6_default, dtype=float).reshape(-1, 1, 1), q5.shape)
+    q6 = np.where(np.abs(s5) < 1e-8, default, np.arctan2(y, x))
+    q1b = np.broadcast_to(q1[:, :, None], q5.shape)
+    t01 = _dh_batch(q1b, d1, 0.0, DH_ALPHA[0])
+    t45 = _dh_batch(q5, d5, 0.0, DH_ALPHA[4])
+    t56 = _dh_batch(q6, d6, 0.0, DH_ALPHA[5])
+    t14 = _rigid_inverse(t01) @ t[:, None, None] @ _rigid_inverse(t45 @ t56)  # N x 2 x 2 x 4 x 4
+    p13 = t14[..., :3, :3] @ np.array([0.0, -d4, 0.0]) + t14[..., :3, 3]
+    length = np.linalg.norm(p13, axis=-1)
+    cos3 = (length**2 - a2**2 - a3**2) / (2 * a2 * a3)
+    ok3 = np.abs(cos3) <= 1.0 + 1e-9
+    acos3 = np.arccos(np.clip(cos3, -1.0, 1.0))
+    q3 = np.stack([acos3, -acos3], axis=3)  # N x 2 x 2 x 2
+    lengthb = length[..., None]
+    q2 = -np.arctan2(p13[..., 1, None], -p13[..., 0, None]) + np.arcsin(
+        np.clip(a3 * np.sin(q3) / np.maximum(lengthb, 1e-12), -1.0, 1.0)
+    )
+    t12 = _dh_batch(q2, 0.0, a2, DH_ALPHA[1])
+    t23 = _dh_batch(q3, 0.0, a3, DH_ALPHA[2])
+    t34 = _rigid_inverse(t12 @ t23) @ t14[:, :, :, None]
+    q4 = np.arctan2(t34[..., 1, 0], t34[..., 0, 0])
+    shape = q3.shape
+    q = np.stack(
+        [np.broadcast_to(q1[:, :, None, None], shape), q2, q3, q4,
+         np.broadcast_to(q5[..., None], shape), np.broadcast_to(q6[..., None], shape)],
+        axis=-1,
+    )  # fmt: skip
+    q = np.arctan2(np.sin(q), np.cos(q)).reshape(n, 8, 6)
+    valid = (reach[:, None, None, None] & ok5[:, :, None, None] & ok3[..., None]) & np.ones(shape, dtype=bool)
+    return q, valid.reshape(n, 8)
+
+
+def nearest_turn_batch(q: np.ndarray, near: np.ndarray, limits: JointLimits) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`nearest_turn` for arrays (``near`` broadcasts to ``q``): ``(turned q, within limits)``."""
+    q = np.asarray(q, dtype=float)
+    near = np.broadcast_to(np.asarray(near, dtype=float), q.shape)
+    base = np.round((near - q) / (2 * np.pi))
+    options = q[..., None] + 2 * np.pi * (base[..., None] + np.array([0.0, -1.0, 1.0]))  # ... x 6 x 3
+    lower, upper = limits.lower_rad[:, None] - 1e-9, limits.upper_rad[:, None] + 1e-9
+    inside = (options >= lower) & (options <= upper)
+    distance = np.where(inside, np.abs(options - near[..., None]), np.inf)
+    pick = np.argmin(distance, axis=-1)
+    turned = np.take_along_axis(options, pick[..., None], axis=-1)[..., 0]
+    turned = np.clip(turned, limits.lower_rad, limits.upper_rad)
+    ok = np.isfinite(np.take_along_axis(distance, pick[..., None], axis=-1)[..., 0]).all(axis=-1)
+    return turned, ok
+
+
 @dataclass
 class IkSolver:
     """IK for a target frame given in the robot's base (``base_link``) frame.
@@ -143,6 +250,52 @@ class IkSolver:
                 out.append(q)
         out.sort(key=lambda q: float(np.abs(q - near).max()))
         return out
+
+    def solve_batch(
+        self, base_from_targets: np.ndarray, *, near: np.ndarray, tolerance_m: float = 1e-6
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Every branch for ``N`` target poses at once: ``(N x 8 x 6, N x 8 valid)``.
+
+        The closed form, vectorised: each joint turned nearest ``near`` (``6`` or ``N x 6`` or
+        ``N x 8 x 6``) within the limits, and checked by forward kinematics (a branch that misses
+        the pose, e.g. at a singularity, is marked invalid rather than polished). Branch ``k``
+        is the same arm posture for every pose (see :func:`analytic_solutions_batch`).
+        """
+        targets = np.asarray(base_from_targets, dtype=float).reshape(-1, 4, 4)
+        near = np.asarray(near, dtype=float)
+        base_from_tool0 = targets @ np.linalg.inv(self.tool0_from_target)
+        dh_targets = np.linalg.inv(_BASE_LINK_FROM_DH_BASE) @ base_from_tool0
+        q6_default = near[..., 5] if near.ndim == 2 else (near[..., 0, 5] if near.ndim == 3 else float(near[5]))
+        q, valid = analytic_solutions_batch(dh_targets, q6_default=q6_default)
+        reached = dh_forward_batch(q)
+        error = np.linalg.norm(reached[..., :3, 3] - dh_targets[:, None, :3, 3], axis=-1)
+        rotation_error = np.linalg.norm(reached[..., :3, :3] - dh_targets[:, None, :3, :3], axis=(-1, -2))
+        valid &= (error < tolerance_m) & (rotation_error < 1e-4)
+        if near.ndim == 2:
+            near = near[:, None, :]
+        q, inside = nearest_turn_batch(q, near, self.limits)
+        return q, valid & inside
+
+    def solve_line(
+        self, q_start: np.ndarray, base_from_poses: np.ndarray, *, max_step_rad: float
+    ) -> np.ndarray | None:
+        """Joint path through ``K`` poses from ``q_start``: each the solution nearest the previous.
+
+        None when a pose has no solution within ``max_step_rad`` (every joint) of the previous
+        one: out of reach, or a branch flip that a straight line must not make.
+        """
+        q_start = np.asarray(q_start, dtype=float)
+        solutions, valid = self.solve_batch(base_from_poses, near=q_start)
+        path = [q_start]
+        for candidates, ok in zip(solutions, valid, strict=True):
+            if not ok.any():
+                return None
+            steps = np.abs(candidates[ok] - path[-1]).max(axis=1)
+            best = int(np.argmin(steps))
+            if steps[best] > max_step_rad:
+                return None
+            path.append(candidates[ok][best])
+        return np.array(path)
 
     def solve(self, base_from_target: np.ndarray, *, near: np.ndarray) -> np.ndarray | None:
         """The solution nearest ``near`` (None: unreachable within the limits)."""

@@ -6,14 +6,20 @@ Place: **transport** (OMPL, object attached) -> **place** (straight down onto th
 the target point) -> **open** -> **retreat** (straight back along the approach).
 
 Every step is planned before the arm moves: a pick is only started if its approach and lift are
-free too, a place only if its descent and retreat are. Grasps are tried in rank order (antipodal
-quality, approach from above; among the feasible ones the configuration nearest the arm's wins)
-and each is refused for a reason (no IK, collision at the grasp, approach blocked, ...); when all
-fail, the most common reasons are what the error says.
+free too, a place only if its descent and retreat are.
 
-Straight TCP lines are IK'd every ``line_step_m`` from the previous solution (same branch),
-refused if a joint jumps, and checked in ``contact`` collision mode (small margin, the object
-being handled not an obstacle); the free-space motions in ``free`` mode.
+A pick ranks before it builds: one vectorised closed-form IK call gives every arm posture at
+every grasp's pre-grasp and grasp pose; a (grasp, posture) counts when both are within the limits
+on one branch, and all are ordered by the grasp's score (antipodal quality, approach from above)
+less the joint change from the arm to the pre-grasp. In that order each gets the cheap checks
+first (one collision check at the grasp, two at the pre-grasp), then its approach and lift lines,
+then the free-space motion; the first that passes everything is the plan. Each refusal has a
+reason (no IK, fingers in collision at the grasp, approach blocked, ...); when all fail, the most
+common reasons are what the error says.
+
+Straight TCP lines are IK'd every ``line_step_m`` (the closed form, the solution nearest the
+previous one), refused if a joint jumps, and checked in ``contact`` collision mode (small margin,
+the object being handled not an obstacle); the free-space motions in ``free`` mode.
 """
 
 from __future__ import annotations
@@ -53,9 +59,15 @@ class SequenceSettings:
     place_drop_m: float = 0.003  # the object is let go this far above the surface
     line_step_m: float = 0.005
     max_joint_step_rad: float = 0.15  # per line step: more is a branch flip
-    grasp_candidates: int = 100  # ranked grasps tried at most
+    grasp_candidates: int = 2000  # (grasp, arm posture) candidates collision-checked at most
+    line_candidates: int = 200  # of those, approach and lift lines built at most
+    transit_candidates: int = 6  # of those, free-space motions planned at most
+    max_branch_jump_rad: float = 1.0  # pre-grasp and grasp on one posture: no joint differs more
     preshape_clearance_m: float = 0.02  # the fingers open this much wider than the grasp to come in
-    feasible_grasps: int = 3  # feasible ones compared for closeness to the arm
+    # Fused clouds smear an object's top edges outwards: cloud points no higher than its top
+    # and within this much of its footprint are taken as the object's own (not obstacles).
+    halo_m: float = 0.025
+    closeness_weight: float = 2.0  # rank: grasp score - weight * max joint change to the pre-grasp
     planner: str = "rrtconnect"
     plan_time_s: float = 1.0
     simplify_time_s: float = 0.02
@@ -110,6 +122,18 @@ class PlacePlan:
     compute_time_s: float
 
 
+@dataclass(frozen=True)
+class _Ranked:
+    """A grasp in one arm posture, before its lines are built."""
+
+    score: float
+    grasp: Grasp
+    world_from_tcp: np.ndarray
+    pre: np.ndarray  # world_from_tcp of the pre-grasp
+    q_pre: np.ndarray
+    q_grasp: np.ndarray
+
+
 @dataclass
 class _Candidate:
     score: float
@@ -160,18 +184,17 @@ class Sequencer:
         return self.ik.solve_all(self.base_from_world @ world_from_tcp, near=near)
 
     def line(self, q_start: np.ndarray, world_from_start: np.ndarray, world_from_end: np.ndarray) -> np.ndarray | None:
-        """Joint path of a straight TCP line (position interpolated, orientation of the start)."""
+        """Joint path of a straight TCP line (position interpolated, orientation of the start).
+
+        Every ``line_step_m`` the closed-form solution nearest the previous one (one vectorised
+        IK call for the whole line); None if a pose is out of reach or a joint would jump.
+        """
         distance = float(np.linalg.norm(world_from_end[:3, 3] - world_from_start[:3, 3]))
         steps = max(int(np.ceil(distance / self.settings.line_step_m)), 1)
-        path = [np.asarray(q_start, dtype=float)]
-        for k in range(1, steps + 1):
-            pose = world_from_start.copy()
-            pose[:3, 3] = world_from_start[:3, 3] + (world_from_end[:3, 3] - world_from_start[:3, 3]) * k / steps
-            q = self.ik.solve_near(self.base_from_world @ pose, seed=path[-1])
-            if q is None or np.abs(q - path[-1]).max() > self.settings.max_joint_step_rad:
-                return None
-            path.append(q)
-        return np.array(path)
+        fractions = np.arange(1, steps + 1) / steps
+        poses = np.repeat(world_from_start[None], steps, axis=0)
+        poses[:, :3, 3] = world_from_start[:3, 3] + fractions[:, None] * (world_from_end[:3, 3] - world_from_start[:3, 3])
+        return self.ik.solve_line(q_start, self.base_from_world @ poses, max_step_rad=self.settings.max_joint_step_rad)
 
     def _line_valid(self, path: np.ndarray) -> bool:
         return self.checker.path_valid(path, resolution_rad=self.settings.resolution_rad) is None
@@ -214,8 +237,9 @@ class Sequencer:
         # The object's own cloud points are not an obstacle (the fingers go around it); its hull
         # is, except while approaching and lifting.
         region = _object_region(vertices_in_object, world_from_object)
+        halo = _object_halo(vertices_in_object, world_from_object, s.halo_m)
         saved_ignored, saved_obstacles = list(self.cell.ignored), list(self.cell.obstacles)
-        self.cell.ignored.append(region)
+        self.cell.ignored.extend([region, halo])
         self.cell.obstacles = [o for o in self.cell.obstacles if o.name != instance_id]
         self.cell.obstacles.append(ConvexObstacle("target", np.asarray(vertices_in_object), world_from_object))
         checker.rebuild()
@@ -225,96 +249,115 @@ class Sequencer:
             if not ranked:
                 raise SequenceError(f"{instance_id}: no grasp of its template approaches from above in this pose")
             reasons: Counter[str] = Counter()
-            feasible: list[_Candidate] = []
-            for score, grasp, world_from_tcp in ranked[: s.grasp_candidates]:
-                candidate = self._try_grasp(q_now, score, grasp, world_from_tcp, vertices_in_object, world_from_object, reasons)
-                if candidate is not None:
-                    feasible.append(candidate)
-                    if len(feasible) >= s.feasible_grasps:
-                        break
-            if not feasible:
-                why = "; ".join(f"{reason} ({count})" for reason, count in reasons.most_common(3))
-                raise SequenceError(f"{instance_id}: none of {min(len(ranked), s.grasp_candidates)} grasps is feasible: {why}")
-            # Nearest to the arm among the feasible, with quality as the tie-breaker.
-            feasible.sort(key=lambda c: float(np.abs(c.approach[0] - q_now).max()) - 0.5 * c.score)
-            errors = []
-            for candidate in feasible:
+            candidates = self._rank_candidates(q_now, ranked, reasons)
+            lines = transits = 0
+            errors: list[str] = []
+            for candidate in candidates[: s.grasp_candidates]:
+                if lines >= s.line_candidates or transits >= s.transit_candidates:
+                    break
+                feasible = self._check_candidate(candidate, vertices_in_object, world_from_object, reasons)
+                if feasible == "lines":
+                    lines += 1
+                if not isinstance(feasible, _Candidate):
+                    continue
+                lines += 1
+                transits += 1
                 checker.detach()
                 checker.set_gripper_width(GRIPPER_MAX_WIDTH_M)  # the fingers are open until pre-shaped
                 checker.set_mode("free")
                 plan_start = time.perf_counter()
                 try:
-                    transit = self._transit(q_now, candidate.approach[0])
+                    transit = self._transit(q_now, feasible.approach[0])
                 except PlanningError as error:
                     errors.append(error.reason)
+                    reasons["no collision-free motion to the pre-grasp"] += 1
                     continue
                 transit_time = time.perf_counter() - plan_start
-                tcp_from_object = np.linalg.inv(candidate.world_from_tcp) @ world_from_object
-                held = HeldObject(instance_id, np.asarray(vertices_in_object), tcp_from_object, world_from_object, candidate.grasp.width_m)
+                tcp_from_object = np.linalg.inv(feasible.world_from_tcp) @ world_from_object
+                held = HeldObject(instance_id, np.asarray(vertices_in_object), tcp_from_object, world_from_object, feasible.grasp.width_m)
                 steps = [
                     Step("pre-grasp", self._time(transit, line=False), compute_time_s=transit_time),
-                    Step("pre-shape", gripper_width_m=candidate.open_width_m),
-                    Step("approach", self._time(candidate.approach, line=True)),
+                    Step("pre-shape", gripper_width_m=feasible.open_width_m),
+                    Step("approach", self._time(feasible.approach, line=True)),
                     Step("close", gripper_width_m=0.0),
-                    Step("lift", self._time(candidate.lift, line=True)),
+                    Step("lift", self._time(feasible.lift, line=True)),
                 ]
                 planned = True
-                return PickPlan(steps, candidate.world_from_tcp, held, time.perf_counter() - started)
-            raise SequenceError(f"{instance_id}: no collision-free motion to any feasible grasp ({errors[0]})")
+                return PickPlan(steps, feasible.world_from_tcp, held, time.perf_counter() - started)
+            why = "; ".join(f"{reason} ({count})" for reason, count in reasons.most_common(3)) or "no candidate"
+            if errors:
+                why += f"; last motion planning error: {errors[-1]}"
+            raise SequenceError(f"{instance_id}: none of {len(ranked)} grasps is feasible: {why}")
         finally:
             # After a pick the object's old place stays empty; after a failure all is as before.
-            self.cell.ignored = saved_ignored + ([region] if planned else [])
+            self.cell.ignored = saved_ignored + ([region, halo] if planned else [])
             self.cell.obstacles = [o for o in saved_obstacles if not (planned and o.name == instance_id)]
             checker.rebuild()
             checker.detach()
             checker.set_mode("free")
 
-    def _try_grasp(
-        self,
-        q_now: np.ndarray,
-        score: float,
-        grasp: Grasp,
-        world_from_tcp: np.ndarray,
-        vertices_in_object: np.ndarray,
-        world_from_object: np.ndarray,
-        reasons: Counter[str],
-    ) -> _Candidate | None:
-        s = self.settings
-        for open_width in sorted({min(grasp.width_m + s.preshape_clearance_m, GRIPPER_MAX_WIDTH_M), GRIPPER_MAX_WIDTH_M}):
-            candidate = self._try_grasp_open(q_now, score, grasp, world_from_tcp, vertices_in_object, world_from_object, reasons, open_width)
-            if candidate is not None:
-                return candidate
-        return None
+    def _rank_candidates(
+        self, q_now: np.ndarray, ranked: list[tuple[float, Grasp, np.ndarray]], reasons: Counter[str]
+    ) -> list[_Ranked]:
+        """Every (grasp, arm posture) with IK at its pre-grasp and grasp, best first.
 
-    def _try_grasp_open(
-        self,
-        q_now: np.ndarray,
-        score: float,
-        grasp: Grasp,
-        world_from_tcp: np.ndarray,
-        vertices_in_object: np.ndarray,
-        world_from_object: np.ndarray,
-        reasons: Counter[str],
-        open_width: float,
-    ) -> _Candidate | None:
+        One vectorised IK call for all pre-grasp poses and one for all grasp poses; a posture
+        counts when both are within the limits and on the same branch (no joint jumps between
+        them). Rank: the grasp's score (antipodal quality, approach from above) less
+        ``closeness_weight`` times the largest joint change from the arm to the pre-grasp.
+        """
+        s = self.settings
+        world_from_tcp = np.array([item[2] for item in ranked])
+        pre = world_from_tcp.copy()
+        pre[:, :3, 3] -= world_from_tcp[:, :3, 2] * s.approach_distance_m
+        q_pre, ok_pre = self.ik.solve_batch(self.base_from_world @ pre, near=q_now)
+        q_grasp, ok_grasp = self.ik.solve_batch(self.base_from_world @ world_from_tcp, near=q_pre)
+        same_branch = np.abs(q_grasp - q_pre).max(axis=2) <= s.max_branch_jump_rad
+        ok = ok_pre & ok_grasp & same_branch
+        unreachable = ~ok_pre.any(axis=1)
+        reasons["pre-grasp out of reach"] += int(unreachable.sum())
+        reasons["grasp out of reach"] += int((~unreachable & ~(ok_pre & ok_grasp).any(axis=1)).sum())
+        scores = np.array([item[0] for item in ranked])
+        distance = np.abs(q_pre - q_now).max(axis=2)
+        cost = np.where(ok, -scores[:, None] + s.closeness_weight * distance, np.inf)
+        order = np.argsort(cost, axis=None, kind="stable")
+        out = []
+        for flat in order[: int(np.isfinite(cost).sum())]:
+            m, k = divmod(int(flat), 8)
+            score, grasp, pose = ranked[m]
+            out.append(_Ranked(score, grasp, pose, pre[m], q_pre[m, k], q_grasp[m, k]))
+        return out
+
+    def _check_candidate(
+        self, c: _Ranked, vertices_in_object: np.ndarray, world_from_object: np.ndarray, reasons: Counter[str]
+    ) -> _Candidate | str:
+        """The candidate with its approach and lift lines, all collision-free; else a stage name.
+
+        Cheap checks first (the grasp and pre-grasp configurations, one collision check each),
+        then the lines: ``"cheap"`` means it failed before any line was built, ``"lines"`` after.
+        """
         s = self.settings
         checker = self.checker
-        checker.detach()
-        checker.set_gripper_width(open_width)
-        pre = world_from_tcp.copy()
-        pre[:3, 3] -= world_from_tcp[:3, 2] * s.approach_distance_m
-        solutions = self._ik_all(pre, q_now)
-        if not solutions:
-            reasons["pre-grasp out of reach"] += 1
-            return None
-        checker.set_mode("free")
-        solutions = [q for q in solutions if checker.is_valid(q)]
-        if not solutions:
-            reasons["pre-grasp in collision"] += 1
-            return None
-        checker.set_mode("contact")
-        for q_pre in solutions[:2]:
-            approach = self.line(q_pre, pre, world_from_tcp)
+        stage = "cheap"
+        for open_width in sorted({min(c.grasp.width_m + s.preshape_clearance_m, GRIPPER_MAX_WIDTH_M), GRIPPER_MAX_WIDTH_M}):
+            checker.detach()
+            checker.set_gripper_width(open_width)
+            checker.set_mode("contact")
+            if not checker.is_valid(c.q_grasp):
+                reasons["fingers in collision at the grasp"] += 1
+                continue
+            checker.set_mode("free")
+            if not checker.is_valid(c.q_pre):
+                reasons["pre-grasp in collision"] += 1
+                continue
+            checker.set_gripper_width(GRIPPER_MAX_WIDTH_M)  # arriving there with the fingers open
+            if not checker.is_valid(c.q_pre):
+                reasons["pre-grasp in collision (fingers fully open)"] += 1
+                continue
+            stage = "lines"
+            checker.set_gripper_width(open_width)
+            checker.set_mode("contact")
+            approach = self.line(c.q_pre, c.pre, c.world_from_tcp)
             if approach is None:
                 reasons["approach line not reachable"] += 1
                 continue
@@ -322,13 +365,13 @@ class Sequencer:
                 reasons["approach in collision"] += 1
                 continue
             q_grasp = approach[-1]
-            lifted = _translated(world_from_tcp, np.array([0.0, 0.0, s.lift_distance_m]))
-            lift = self.line(q_grasp, world_from_tcp, lifted)
+            lifted = _translated(c.world_from_tcp, np.array([0.0, 0.0, s.lift_distance_m]))
+            lift = self.line(q_grasp, c.world_from_tcp, lifted)
             if lift is None:
                 reasons["lift not reachable"] += 1
                 continue
-            tcp_from_object = np.linalg.inv(world_from_tcp) @ world_from_object
-            checker.set_gripper_width(grasp.width_m)
+            tcp_from_object = np.linalg.inv(c.world_from_tcp) @ world_from_object
+            checker.set_gripper_width(c.grasp.width_m)
             checker.attach(vertices_in_object, tcp_from_object)
             checker.set_mode("contact")
             lift_ok = self._line_valid(lift)
@@ -336,12 +379,11 @@ class Sequencer:
             lift_end_ok = checker.is_valid(lift[-1])
             checker.detach()
             checker.set_gripper_width(open_width)
-            checker.set_mode("contact")
             if not lift_ok or not lift_end_ok:
                 reasons["lift in collision"] += 1
                 continue
-            return _Candidate(score, world_from_tcp, grasp, q_grasp, approach, lift, open_width)
-        return None
+            return _Candidate(c.score, c.world_from_tcp, c.grasp, q_grasp, approach, lift, open_width)
+        return stage
 
     # -- place -----------------------------------------------------------------------------
     def plan_place(self, q_now: np.ndarray, held: HeldObject, target_in_world: np.ndarray) -> PlacePlan:
@@ -430,3 +472,19 @@ def _object_region(vertices_in_object: np.ndarray, world_from_object: np.ndarray
     pose = np.asarray(world_from_object, dtype=float).copy()
     pose[:3, 3] = pose[:3, :3] @ ((low + high) / 2) + pose[:3, 3]
     return OrientedBox(pose, (high - low) / 2 + margin_m)
+
+
+def _object_halo(vertices_in_object: np.ndarray, world_from_object: np.ndarray, halo_m: float) -> OrientedBox:
+    """The world-aligned box around the object's hull, ``halo_m`` wider, up to just above its top.
+
+    Fusion smears depth edges, so the top of an object comes with a rim of points beyond its
+    real outline; as obstacles they would keep the fingers from ever reaching a low, flat
+    object. Points above the object's top stay obstacles, as do the hulls the planner knows.
+    """
+    world = np.asarray(vertices_in_object, dtype=float) @ world_from_object[:3, :3].T + world_from_object[:3, 3]
+    low, high = world.min(axis=0), world.max(axis=0)
+    low = low - np.array([halo_m, halo_m, 0.012])
+    high = high + np.array([halo_m, halo_m, 0.003])
+    pose = np.eye(4)
+    pose[:3, 3] = (low + high) / 2
+    return OrientedBox(pose, (high - low) / 2)

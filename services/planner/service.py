@@ -9,13 +9,16 @@
 | ``detector/detections`` | Detections | queried: where the instance is |
 | ``fusion/cloud`` | PointCloud | queried: the cell model the detections were made on |
 | ``objectdb/objects/<name>`` | ObjectTemplate | queried: shape and grasps of the template |
+| ``objectdb/change``, ``objectdb/list`` | ObjectChange, ObjectList | in / queried: grasps precomputed |
 | ``robot/execute``, ``robot/gripper``, ``robot/stop`` | Trajectory, GripperCommand, StopCommand | out |
 
 Each request is planned in full before the arm moves (in a worker thread, so the loop keeps
 serving); steps then run one by one, each reported as it starts and ends. Any failure (no plan,
 a refused or stopped trajectory, a grasp that closed on nothing) stops the arm (``robot/stop``)
 and ends the request with ``failed`` and the reason. Grasps are computed once per template
-version and kept. The cell model is taken from fusion when the detections change; objects the
+version and kept, ahead of any pick: for the whole library at start and for every template
+objectdb announces on ``objectdb/change`` (a pick of a template still being prepared waits for
+that computation rather than starting another). The cell model is taken from fusion when the detections change; objects the
 planner moved are tracked in it until then.
 """
 
@@ -72,6 +75,17 @@ def sequence_settings(settings: PlannerSettings) -> SequenceSettings:
     )  # fmt: skip
 
 
+def hull_vertices(vertices: np.ndarray) -> np.ndarray:
+    """The vertices of the convex hull (what the collision model uses), fewer to hull again."""
+    from scipy.spatial import ConvexHull
+
+    vertices = np.asarray(vertices, dtype=float)
+    try:
+        return vertices[ConvexHull(vertices).vertices]
+    except Exception:  # degenerate (flat) shapes: keep them as they are
+        return vertices
+
+
 def template_shape(template: ObjectTemplate) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Surface points, outward normals and hull vertices of a template (object frame)."""
     points = np.asarray(template.points, dtype=float)
@@ -91,6 +105,7 @@ class PlannerNode:
     bus: Bus
     model: RobotModel = field(default_factory=RobotModel)
     grasps: dict[tuple[str, int], list[Grasp]] = field(default_factory=dict)
+    grasp_jobs: dict[tuple[str, int], asyncio.Future] = field(default_factory=dict)
     held: HeldObject | None = None
     sequencer: Sequencer | None = None
     model_stamp_nanos: int = -1
@@ -161,16 +176,81 @@ class PlannerNode:
         return detections
 
     async def _template_grasps(self, name: str) -> tuple[list[Grasp], np.ndarray]:
+        """The template's grasps and hull: from the cache, a computation under way, or now."""
         template = await self._first(keys.objectdb_object(self.cell_key, name), ObjectTemplate)
         if template is None:
             raise PlannerError(f"the object library has no template {name!r}")
-        points, normals, hull = template_shape(template)
+        return await self.prepare(template)
+
+    async def prepare(self, template: ObjectTemplate) -> tuple[list[Grasp], np.ndarray]:
+        """Compute (once per name and version) a template's grasps and hull, in a worker thread.
+
+        Called when objectdb announces a put, for every template at start, and at pick time;
+        a computation already under way is awaited, not repeated.
+        """
         key = (template.name, template.version)
-        if key not in self.grasps:
-            started = time.perf_counter()
-            self.grasps[key] = await asyncio.to_thread(antipodal_grasps, points, normals)
-            log.info("%d grasps for %s v%d in %.2f s", len(self.grasps[key]), name, template.version, time.perf_counter() - started)
-        return self.grasps[key], hull
+        job = self.grasp_jobs.get(key)
+        if job is None:
+            job = self.grasp_jobs[key] = asyncio.ensure_future(self._compute_grasps(template))
+            job.add_done_callback(lambda done: done.cancelled() or done.exception())  # never "unretrieved"
+        try:
+            return await asyncio.shield(job)
+        except Exception:
+            self.grasp_jobs.pop(key, None)  # a failed computation may be tried again
+            raise
+
+    async def _compute_grasps(self, template: ObjectTemplate) -> tuple[list[Grasp], np.ndarray]:
+        started = time.perf_counter()
+        points, normals, hull = template_shape(template)
+        grasps, hull = await asyncio.to_thread(lambda: (antipodal_grasps(points, normals), hull_vertices(hull)))
+        self.grasps[(template.name, template.version)] = grasps
+        log.info("%d grasps for %s v%d in %.2f s", len(grasps), template.name, template.version, time.perf_counter() - started)
+        return grasps, hull
+
+    async def prepare_by_name(self, name: str, version: int | None = None) -> None:
+        """Fetch a template from objectdb and prepare it (background: failures are logged only)."""
+        if version is not None and (name, version) in self.grasp_jobs:
+            return
+        try:
+            template = await self._first(keys.objectdb_object(self.cell_key, name), ObjectTemplate)
+            if template is not None:
+                await self.prepare(template)
+        except Exception as error:  # a background warm-up: the pick computes what is missing
+            log.warning("could not prepare the grasps of %s: %s", name, error)
+
+    async def watch_library(self) -> None:
+        """Prepare every template in the library, then each one objectdb stores from now on."""
+        from telepick.messages.objectdb import ObjectChange, ObjectList
+
+        cell = self.cell_key
+        changes = self.bus.subscribe(keys.objectdb_change(cell), ObjectChange)
+        background: set[asyncio.Task] = set()
+
+        def spawn(name: str, version: int | None) -> None:
+            task = asyncio.create_task(self.prepare_by_name(name, version))
+            background.add(task)
+            task.add_done_callback(background.discard)
+
+        try:
+            try:
+                listing = await self._first(keys.objectdb_list(cell), ObjectList, timeout_s=5.0)
+            except Exception as error:  # objectdb not up yet: its change events will come
+                log.info("object library not listed at start (%s)", error)
+                listing = None
+            for info in listing.objects if listing is not None else []:
+                spawn(info.name, info.version)
+            while True:
+                change = await changes.next()
+                if change.change == "put":
+                    spawn(change.name, change.version)
+                else:
+                    for key in [k for k in self.grasp_jobs if k[0] == change.name]:
+                        self.grasp_jobs.pop(key, None)
+                        self.grasps.pop(key, None)
+        finally:
+            changes.close()
+            for task in background:
+                task.cancel()
 
     # -- execution -------------------------------------------------------------------------
     async def _execute(self, step: Step) -> tuple[float, str]:
@@ -200,6 +280,21 @@ class PlannerNode:
         if step.name == "close" and state.holding is None:
             raise PlannerError("the gripper closed on nothing: the object is not where the model has it")
         return time.perf_counter() - started, state.message
+
+    def _dump(self, action: str, instance: str, sequencer: Sequencer, **inputs: object) -> None:
+        """Save a failed plan's inputs (cell model included) for offline replay, if asked to."""
+        folder = self.settings.dump_dir
+        if folder is None:
+            return
+        import pickle
+
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            path = folder / f"{action}-{instance.replace('#', '_')}-{time.time_ns()}.pickle"
+            path.write_bytes(pickle.dumps({"action": action, "instance": instance, "cell": sequencer.cell, **inputs}))
+            log.info("inputs of the failed %s saved to %s", action, path)
+        except Exception as error:  # diagnostics must not fail the request twice
+            log.warning("could not save the failed %s's inputs: %s", action, error)
 
     def _stop(self, reason: str) -> None:
         try:
@@ -240,9 +335,13 @@ class PlannerNode:
                 grasps, hull = await self._template_grasps(detection.name)
                 pose = self.moved.get(instance, np.asarray(detection.world_from_object, dtype=float))
                 q_now = await self._state()
-                plan = await asyncio.to_thread(
-                    lambda: sequencer.plan_pick(q_now, instance_id=instance, world_from_object=pose, grasps=grasps, vertices_in_object=hull)
-                )
+                try:
+                    plan = await asyncio.to_thread(
+                        lambda: sequencer.plan_pick(q_now, instance_id=instance, world_from_object=pose, grasps=grasps, vertices_in_object=hull)
+                    )
+                except SequenceError:
+                    self._dump("pick", instance, sequencer, q_now=q_now, world_from_object=pose, grasps=grasps, hull=hull)
+                    raise
                 compute_s = time.perf_counter() - started
                 log.info("pick %s planned in %.2f s (%d steps)", instance, compute_s, len(plan.steps))
                 async for progress in self._run_steps("pick", instance, plan.steps, compute_s):
@@ -275,7 +374,11 @@ class PlannerNode:
                     raise PlannerError("holding nothing: pick an object first")
                 sequencer = self.sequencer
                 q_now = await self._state()
-                plan = await asyncio.to_thread(sequencer.plan_place, q_now, held, target)
+                try:
+                    plan = await asyncio.to_thread(sequencer.plan_place, q_now, held, target)
+                except SequenceError:
+                    self._dump("place", instance, sequencer, q_now=q_now, held=held, target=target)
+                    raise
                 compute_s = time.perf_counter() - started
                 log.info("place %s planned in %.2f s", instance, compute_s)
                 async for progress in self._run_steps("place", instance, plan.steps, compute_s):
@@ -307,6 +410,7 @@ async def run(settings: Settings, bus: Bus) -> None:
     tokens = [bus.serve(keys.planner_pick(cell), node.on_pick), bus.serve(keys.planner_place(cell), node.on_place)]
     log.info("planner up: %s, octree %.0f mm", settings.motion.planner, settings.octree_resolution_m * 1000)
     try:
+        await node.watch_library()  # runs until cancelled
         await asyncio.Event().wait()
     finally:
         for token in tokens:

@@ -168,3 +168,65 @@ def test_one_pick_and_place_in_the_twin(model: RobotModel, start: np.ndarray) ->
     assert np.linalg.norm(lying[:2, 3] - target[:2]) < 0.01
     expected = place.world_from_object[2, 3] - sequencer.settings.place_drop_m
     assert abs(lying[2, 3] - expected) < 0.005
+
+
+def test_the_fast_collision_states_agree_with_the_exhaustive_check(model: RobotModel, world, start: np.ndarray) -> None:
+    """Each (mode, holding) state's broad phase says what every pair checked one by one says."""
+    checker = CollisionChecker(model, _cell_with_objects(world))
+    body = world.objects[0]
+    rng = np.random.default_rng(4)
+    configurations = [start + rng.normal(scale=0.6, size=6) for _ in range(40)]
+    seen_collision = seen_free = 0
+    for offset in (0.0, 0.05):  # the held object moved in the gripper: no rebuild, same answers
+        placement = np.eye(4)
+        placement[:3, 3] = [0.0, 0.0, 0.03 + offset]
+        for holding in (False, True):
+            if holding:
+                checker.attach(body.hull_vertices, placement)
+            else:
+                checker.detach()
+            for mode in ("free", "contact", "free"):
+                checker.set_mode(mode)
+                for q in configurations:
+                    valid = checker.is_valid(q)
+                    assert valid == (not checker.collisions(q)), (mode, holding, offset)
+                    seen_collision += not valid
+                    seen_free += valid
+    assert seen_collision and seen_free
+
+
+def test_moving_a_held_object_in_the_gripper_is_what_attaching_it_there_fresh_is(model: RobotModel, world, start: np.ndarray) -> None:
+    cell = _cell_with_objects(world)
+    body = world.objects[0]
+    first, there = np.eye(4), np.eye(4)
+    first[:3, 3] = [0.0, 0.0, 0.03]
+    there[:3, 3] = [0.0, 0.04, 0.08]
+    moved = CollisionChecker(model, cell)
+    moved.attach(body.hull_vertices, first)
+    moved.attach(body.hull_vertices, there)  # same shape: moved, not rebuilt
+    fresh = CollisionChecker(model, cell)
+    fresh.attach(body.hull_vertices, there)
+    rng = np.random.default_rng(5)
+    answers = []
+    for q in (start + rng.normal(scale=0.6, size=6) for _ in range(60)):
+        answers.append(fresh.is_valid(q))
+        assert moved.is_valid(q) == answers[-1]
+    assert any(answers) and not all(answers)
+
+
+def test_the_vectorised_ik_finds_every_solution_the_scalar_one_does(model: RobotModel) -> None:
+    ik = IkSolver.for_tcp(model)
+    rng = np.random.default_rng(6)
+    q = rng.uniform(-3.0, 3.0, (60, 6))
+    targets = np.array([model.base_from_tcp(x) for x in q])
+    solutions, valid = ik.solve_batch(targets, near=q)
+    assert valid.any(axis=1).all()
+    for index in range(len(q)):
+        found = solutions[index][valid[index]]
+        for solution in found:
+            np.testing.assert_allclose(model.base_from_tcp(solution), targets[index], atol=1e-6)
+        for expected in ik.solve_all(targets[index], near=q[index]):
+            assert np.abs(found - expected).max(axis=1).min() < 1e-6
+    far = np.eye(4)
+    far[:3, 3] = [1.5, 0.0, 0.2]
+    assert not ik.solve_batch(far[None], near=np.zeros(6))[1].any()
