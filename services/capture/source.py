@@ -16,6 +16,7 @@ import json
 import logging
 import time
 from collections.abc import AsyncIterator
+from concurrent.futures import ThreadPoolExecutor
 from typing import Protocol
 
 import numpy as np
@@ -56,6 +57,7 @@ class SimCamera:
         self.frame_id = frame_id
         self.sequence = 0
         self._rng = np.random.default_rng(camera.seed)
+        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-camera-shade")
 
     def poses(self, world: CellWorld, arm_q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(true, prior)`` ``world_from_camera`` for an arm configuration."""
@@ -73,12 +75,17 @@ class SimCamera:
         result = self.renderer.render(
             true, world, arm_q=arm_q, gripper_angle_rad=self.model.gripper_angle(gripper_width_m)
         )
+        # Colour and depth at once on two threads (numpy releases the GIL), each with its own
+        # random stream so that the frames do not depend on which finishes first.
+        shade_rng, depth_rng = self._rng.spawn(2)
+        colour = self._worker.submit(shade, result, self.camera.lighting, shade_rng)
+        depth = stereo_depth(result, self.camera, depth_rng)
         frame = RGBDFrame(
             stamp_nanos=stamp_nanos,
             frame_id=self.frame_id,
             sequence=self.sequence,
-            colour=shade(result, self.camera.lighting, self._rng),
-            depth=stereo_depth(result, self.camera, self._rng),
+            colour=colour.result(),
+            depth=depth,
             depth_scale=self.camera.depth_scale,
             intrinsics=self.intrinsics,
             world_from_camera=prior,

@@ -1,15 +1,26 @@
 """The default scan path: the wrist camera orbits the table, looking at it, in joint waypoints.
 
-The hanging UR5e sits above the table's centre, so an orbit is natural: camera positions on
-rings around the vertical axis through the base, each looking at a point on the table top (one
-ring looks across the centre at the far side, one looks outwards at the edges). The camera
-poses become joint waypoints by IK, each seeded with the previous solution so that the path
-stays on one arm branch and is continuous; :func:`scan_trajectory` times it within the limits.
+The hanging UR5e sits above the table's centre, its shoulder only 16 cm under the ceiling, so the
+views are chosen for what the arm can reach without touching the ceiling, the walls or itself
+and without coming into the camera's view: camera positions on rings around the vertical axis
+through the base, each looking at a point on the table top. The first ring looks almost straight
+down from 33 cm above the table, close to the base axis, so its views overlap over the table's
+centre; the second looks obliquely outwards at the edges and the sides of the objects. (A ring
+higher up, with the camera looking down, is out of reach: the elbow would rise through the
+ceiling, or hang in front of the camera.)
+
+The camera poses become joint waypoints by IK on one arm branch (the one of
+:data:`HOME_POSITIONS_RAD`): each view is reached by following the camera from the previous one
+in small steps, so that the path stays on that branch and is continuous, and each joint's path
+is then turned by whole turns to fit the limits and start nearest the arm. An ``is_valid``
+callable (e.g. the planner's collision checker) may veto waypoints and the motion between them;
+another branch is then tried. :func:`scan_trajectory` times the path within the limits.
 """
 
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,8 +40,11 @@ __all__ = [
     "tool0_from_camera",
 ]
 
-# Arm pose at start: the first view of the default scan (elbow up, camera looking down).
-HOME_POSITIONS_RAD = (-0.5719, 1.3996, -2.8793, -0.2110, 1.6477, 0.5673)
+# Arm pose at start: the first view of the default scan (camera 33 cm above the table looking
+# down, elbow out to the side about 25 cm under the ceiling, wrist outside the view).
+HOME_POSITIONS_RAD = (-2.1109, -0.2636, -2.8022, -1.5420, -1.7431, -1.0217)
+
+Validity = Callable[[np.ndarray], bool]
 
 
 def tool0_from_camera(
@@ -80,15 +94,27 @@ class ScanRing:
 
 
 def default_rings() -> list[ScanRing]:
-    """Two rings looking outwards (the arm hangs from the centre, behind the camera).
+    """Two rings (see the module doc), swept in opposite senses so that the base turns back.
 
-    The first looks down almost vertically, so its views reach across the table's centre; the
-    second looks obliquely at the table's edges and the sides of the objects.
+    The first looks down, 4 deg off vertical (outwards), from 20 cm off the base axis: each view
+    spans the centre and reaches 43 cm out. The second looks at the table's edges from 36 cm out,
+    42 cm above the table; it starts where the first ends.
     """
     return [
-        ScanRing(radius_m=0.30, height_above_table_m=0.50, target_radius_m=0.36, views=12, sweep_deg=-330.0),
+        ScanRing(radius_m=0.20, height_above_table_m=0.33, target_radius_m=0.22, views=12, sweep_deg=-330.0),
         ScanRing(radius_m=0.36, height_above_table_m=0.42, target_radius_m=0.75, views=12, start_deg=-345.0, sweep_deg=330.0),
     ]
+
+
+def _ring_views(centre: np.ndarray, table_height_m: float, ring: ScanRing) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``(eye, target)`` of each view of a ring, in the world frame."""
+    views = []
+    for angle in np.deg2rad(ring.start_deg + np.linspace(0.0, ring.sweep_deg, ring.views)):
+        direction = np.array([np.cos(angle), np.sin(angle)])
+        eye = np.r_[centre + ring.radius_m * direction, table_height_m + ring.height_above_table_m]
+        target = np.r_[centre + ring.target_radius_m * direction, table_height_m]
+        views.append((eye, target))
+    return views
 
 
 def scan_camera_poses(
@@ -96,14 +122,11 @@ def scan_camera_poses(
 ) -> list[np.ndarray]:
     """``world_from_camera`` of every view of the scan, ring after ring."""
     centre = world_from_base[:2, 3]
-    poses = []
-    for ring in rings or default_rings():
-        for angle in np.deg2rad(ring.start_deg + np.linspace(0.0, ring.sweep_deg, ring.views)):
-            direction = np.array([np.cos(angle), np.sin(angle)])
-            eye = np.r_[centre + ring.radius_m * direction, table_height_m + ring.height_above_table_m]
-            target = np.r_[centre + ring.target_radius_m * direction, table_height_m]
-            poses.append(look_at(eye, target))
-    return poses
+    return [
+        look_at(eye, target)
+        for ring in rings or default_rings()
+        for eye, target in _ring_views(centre, table_height_m, ring)
+    ]
 
 
 def scan_waypoints(
@@ -115,72 +138,149 @@ def scan_waypoints(
     rings: list[ScanRing] | None = None,
     seed: np.ndarray | None = None,
     limits: JointLimits | None = None,
+    is_valid: Validity | None = None,
 ) -> np.ndarray:
-    """Joint waypoints (Kx6) that put the camera at each scan pose; unreachable views are skipped."""
+    """Joint waypoints (Kx6) that put the camera at each scan pose; unreachable views are skipped.
+
+    ``seed`` (default :data:`HOME_POSITIONS_RAD`) is where the arm starts: the joints are turned
+    by whole turns to start nearest it. ``is_valid``, if given, must accept every waypoint and
+    the straight joint motion between consecutive ones (checked every 0.02 rad).
+    """
     limits = limits or ur5e_limits()
     base_from_world = np.linalg.inv(world_from_base)
-    q = np.array(HOME_POSITIONS_RAD if seed is None else seed, dtype=float)
-    waypoints: list[np.ndarray] = []
-    for ring in rings or default_rings():
-        poses = scan_camera_poses(world_from_base=world_from_base, table_height_m=table_height_m, rings=[ring])
-        for index, world_from_camera in enumerate(poses):
-            target = base_from_world @ world_from_camera
-            solution = None
-            if index > 0:
-                solution = model.inverse_kinematics(target, tool0_from_target=tool0_from_camera, seed=q, limits=limits)
-            if solution is None or np.abs(solution - q).max() > 1.0:
-                # The first view picks the arm's branch; later ones stay near the last view.
-                solution = _best_branch(
-                    model, target, tool0_from_camera, world_from_base, q, limits, first=index == 0 and not waypoints
-                )
-            if solution is None:
-                continue  # unreachable on this branch: leave the view out
-            waypoints.append(solution)
-            q = solution
-    if len(waypoints) < 2:
-        raise ValueError("the scan path is not reachable from this mount")
-    return np.array(waypoints)
+    start = np.array(HOME_POSITIONS_RAD if seed is None else seed, dtype=float)
+    centre = world_from_base[:2, 3]
+    views = [view for ring in rings or default_rings() for view in _ring_views(centre, table_height_m, ring)]
+    targets = [base_from_world @ look_at(eye, target) for eye, target in views]
+    for first in _first_view_candidates(model, targets[0], tool0_from_camera, limits):
+        if is_valid is not None and not is_valid(_fit_turns(first[None], start, limits)[0]):
+            continue
+        path = _follow(model, views, base_from_world, tool0_from_camera, first, limits)
+        if len(path) < 2:
+            continue
+        path = _fit_turns(path, start, limits)
+        if path is None:
+            continue
+        if is_valid is None or _path_valid(path, is_valid):
+            return path
+    raise ValueError("the scan path is not reachable from this mount")
 
 
-def _unwrap(q: np.ndarray, near: np.ndarray, limits: JointLimits) -> np.ndarray:
-    """The same pose with each joint turned by whole turns to lie nearest ``near`` (in limits)."""
-    q = q.copy()
+def _first_view_candidates(
+    model: RobotModel, target: np.ndarray, tool0_from_camera: np.ndarray, limits: JointLimits
+) -> Iterator[np.ndarray]:
+    """IK solutions of the first view: the branch of :data:`HOME_POSITIONS_RAD` first.
+
+    The others (from a grid of seeds over the shoulder/elbow/wrist branches, computed only if
+    asked for) follow, nearest that branch first; they serve other mounts and ``is_valid``.
+    """
+    reference = np.array(HOME_POSITIONS_RAD)
+    found: list[np.ndarray] = []
+
+    def solve(seed: np.ndarray) -> np.ndarray | None:
+        solution = model.inverse_kinematics(target, tool0_from_target=tool0_from_camera, seed=seed, limits=_no_limits())
+        if solution is None:
+            return None
+        solution = _wrap_near(solution, reference, limits)
+        if solution is None or any(np.abs(solution - q).max() < 1e-3 for q in found):
+            return None
+        found.append(solution)
+        return solution
+
+    first = solve(reference)
+    if first is not None:
+        yield first
+    others = [
+        q
+        for pan, lift, elbow, wrist_1, wrist_2 in itertools.product(
+            (0.0, np.pi), (-2.5, -1.5, -0.5, 0.5, 1.5, 2.5), (-2.2, -1.2, 1.2, 2.2), (-1.5, 0.0, 1.5), (-1.57, 1.57)
+        )
+        if (q := solve(np.array([reference[0] + pan, lift, elbow, wrist_1, wrist_2, reference[5]]))) is not None
+    ]
+    yield from sorted(others, key=lambda q: float(np.abs(q - reference).max()))
+
+
+def _follow(
+    model: RobotModel,
+    views: Sequence[tuple[np.ndarray, np.ndarray]],
+    base_from_world: np.ndarray,
+    tool0_from_camera: np.ndarray,
+    first: np.ndarray,
+    limits: JointLimits,
+    *,
+    step_m: float = 0.03,
+    step_deg: float = 4.0,
+    max_joint_step_rad: float = 0.35,
+) -> np.ndarray:
+    """Waypoints from ``first``: the camera moves from view to view in small steps (eye and
+    look-at point interpolated), IK seeded with the last step each time, so that the arm stays
+    on its branch; a view whose steps jump (a singularity, another branch) is left out."""
+    path = [first]
+    q = first
+    for (eye0, target0), (eye1, target1) in zip(views[:-1], views[1:], strict=True):
+        axis0, axis1 = target0 - eye0, target1 - eye1
+        angle = np.degrees(np.arccos(np.clip(axis0 @ axis1 / np.linalg.norm(axis0) / np.linalg.norm(axis1), -1, 1)))
+        steps = int(max(np.ceil(np.linalg.norm(eye1 - eye0) / step_m), np.ceil(angle / step_deg), 1))
+        current = q
+        for s in range(1, steps + 1):
+            f = s / steps
+            pose = base_from_world @ look_at(eye0 + f * (eye1 - eye0), target0 + f * (target1 - target0))
+            solution = model.inverse_kinematics(pose, tool0_from_target=tool0_from_camera, seed=current, limits=_no_limits())
+            if solution is None or np.abs(solution - current).max() > max_joint_step_rad:
+                current = None
+                break
+            current = solution
+        if current is None or not limits.lower_rad[2] <= current[2] <= limits.upper_rad[2]:
+            continue  # this view is off the branch: leave it out, go on from the last one
+        path.append(current)
+        q = current
+    return np.array(path)
+
+
+def _no_limits() -> JointLimits:
+    """Limits wide enough that IK never refuses (turns are fitted to the real ones afterwards)."""
+    wide = np.full(6, 1e9)
+    return JointLimits(-wide, wide, wide, wide)
+
+
+def _wrap_near(q: np.ndarray, near: np.ndarray, limits: JointLimits) -> np.ndarray | None:
+    """Each joint turned by whole turns to lie within the limits nearest ``near`` (None: a
+    joint has no turn within them)."""
+    q = np.array(q, dtype=float)
     for j in range(len(q)):
-        turned = q[j] + 2 * np.pi * np.round((near[j] - q[j]) / (2 * np.pi))
-        if limits.lower_rad[j] <= turned <= limits.upper_rad[j]:
-            q[j] = turned
+        turns = np.arange(np.ceil((limits.lower_rad[j] - q[j]) / (2 * np.pi) - 1e-9),
+                          np.floor((limits.upper_rad[j] - q[j]) / (2 * np.pi) + 1e-9) + 1)  # fmt: skip
+        if not len(turns):
+            return None
+        q[j] += 2 * np.pi * turns[np.argmin(np.abs(q[j] + 2 * np.pi * turns - near[j]))]
     return q
 
 
-def _best_branch(
-    model: RobotModel,
-    target: np.ndarray,
-    tool0_from_camera: np.ndarray,
-    world_from_base: np.ndarray,
-    previous: np.ndarray,
-    limits: JointLimits,
-    *,
-    first: bool,
-) -> np.ndarray | None:
-    """IK from a grid of seeds: the first view takes the branch that keeps the elbow highest
-    (away from the table, out of the camera's view); later ones the branch nearest the last."""
-    best, best_score = None, np.inf
-    for lift, elbow, wrist_1, wrist_2 in itertools.product(
-        (-0.5, -1.0, -1.5, -2.0, -2.5), (-2.2, -1.2, 1.2, 2.2), (-1.5, 0.0, 1.5), (-1.57, 1.57)
-    ):
-        seed = np.array([previous[0], lift, elbow, wrist_1, wrist_2, previous[5]])
-        solution = model.inverse_kinematics(target, tool0_from_target=tool0_from_camera, seed=seed, limits=limits)
-        if solution is None:
-            continue
-        solution = _unwrap(solution, previous, limits)
-        if first:
-            heights = (world_from_base[:3, :3] @ model.joint_origins(solution).T)[2]
-            score = -heights[2]  # the elbow joint's height, negated
-        else:
-            score = float(np.abs(solution - previous).max())
-        if score < best_score:
-            best, best_score = solution, score
-    return best
+def _fit_turns(path: np.ndarray, start: np.ndarray, limits: JointLimits) -> np.ndarray | None:
+    """The path with each joint turned by whole turns so that it stays within the limits and its
+    first waypoint lies nearest ``start``; None if some joint's range does not fit."""
+    path = np.array(path, dtype=float)
+    for j in range(path.shape[1]):
+        low, high = path[:, j].min(), path[:, j].max()
+        # Whole turns k with lower <= low + 2 pi k and high + 2 pi k <= upper.
+        k_min = np.ceil((limits.lower_rad[j] - low) / (2 * np.pi) - 1e-9)
+        k_max = np.floor((limits.upper_rad[j] - high) / (2 * np.pi) + 1e-9)
+        if k_min > k_max:
+            return None
+        k = np.clip(np.round((start[j] - path[0, j]) / (2 * np.pi)), k_min, k_max)
+        path[:, j] += 2 * np.pi * k
+    return path
+
+
+def _path_valid(path: np.ndarray, is_valid: Validity, resolution_rad: float = 0.02) -> bool:
+    """Every waypoint and the straight joint motion between consecutive ones pass ``is_valid``."""
+    if not is_valid(path[0]):
+        return False
+    for a, b in zip(path[:-1], path[1:], strict=True):
+        steps = max(int(np.ceil(np.abs(b - a).max() / resolution_rad)), 1)
+        if not all(is_valid(a + (b - a) * (s / steps)) for s in range(1, steps + 1)):
+            return False
+    return True
 
 
 def scan_trajectory(
@@ -193,6 +293,7 @@ def scan_trajectory(
     rings: list[ScanRing] | None = None,
     limits: JointLimits | None = None,
     speed_fraction: float = 0.25,
+    is_valid: Validity | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Times, positions and velocities from ``start_rad`` through the scan, within the limits."""
     limits = limits or ur5e_limits()
@@ -204,6 +305,7 @@ def scan_trajectory(
         rings=rings,
         seed=np.asarray(start_rad),
         limits=limits,
+        is_valid=is_valid,
     )
     positions = np.vstack([np.asarray(start_rad, dtype=float), waypoints])
     times, velocities = time_parameterise(positions, limits, speed_fraction=speed_fraction, min_segment_s=0.6)

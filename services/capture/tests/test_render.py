@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from telepick.capture.config import DepthNoiseSettings, SimCameraSettings
-from telepick.capture.render import TwinRenderer, depth_sigma_m, hand_eye, stereo_depth
+from telepick.capture.render import TwinRenderer, depth_sigma_m, hand_eye, shade, stereo_depth
 from telepick.capture.source import SimCamera
 from telepick.robot.kinematics import RobotModel
 from telepick.robot.scan import scan_waypoints
@@ -123,11 +123,56 @@ def test_holes_at_grazing_angles_edges_and_beyond_range(model, world) -> None:
     assert np.mean(depth[near_valid] > 0) > 0.95
 
 
-def test_the_scan_keeps_the_arm_out_of_view(model, world, waypoints) -> None:
-    sim = SimCamera(camera(), model=model)
-    for q in waypoints[::3]:
-        sim.frame(world, q, stamp_nanos=0)
-        assert sim.renderer.last_robot_pixels == 0
+def test_the_scan_keeps_the_arm_out_of_view(model, world) -> None:
+    from telepick.robot.scan import HOME_POSITIONS_RAD, scan_trajectory
+    from telepick.robot.trajectory import JointSpline
+
+    times, positions, velocities = scan_trajectory(
+        model, np.array(HOME_POSITIONS_RAD), world_from_base=world.world_from_base, table_height_m=world.layout.table_height_m
+    )
+    spline = JointSpline.through(times, positions, velocities)
+    renderer = TwinRenderer(camera(), model=model)
+    _, true_mount = hand_eye(renderer.camera.hand_eye)
+    # Every waypoint and the motion between them (3 samples per segment).
+    for q in spline.sample(np.linspace(0.0, times[-1], 3 * len(times)))[0]:
+        pose = world.world_from_base @ model.base_from_tool0(q) @ true_mount
+        renderer.render(pose, world, arm_q=q)
+        assert renderer.last_robot_pixels == 0
+
+
+def test_shading_is_lambertian_under_the_cell_lights(model, world, waypoints) -> None:
+    """The vectorised shading equals the textbook formula, pixel by pixel (noise off)."""
+    cam = camera()
+    lighting = cam.lighting.model_copy(update={"colour_noise_sigma": 0.0})
+    renderer = TwinRenderer(cam, model=model)
+    _, true_mount = hand_eye(cam.hand_eye)
+    for q in waypoints[[0, 14]]:
+        pose = world.world_from_base @ model.base_from_tool0(q) @ true_mount
+        result = renderer.render(pose, world, arm_q=q)
+        colour = shade(result, lighting, np.random.default_rng(0)).reshape(-1, 3).astype(float)
+        hit = np.isfinite(result.depth_m).reshape(-1)
+        points = result.points.reshape(-1, 3)[hit].astype(float)
+        normals = result.normals.reshape(-1, 3)[hit].astype(float)
+        towards = pose[:3, 3] - points
+        normals *= np.sign(np.einsum("ij,ij->i", normals, towards))[:, None]  # facing the camera
+        irradiance = np.full(len(points), lighting.ambient)
+        for light in lighting.lights_m:
+            to_light = np.asarray(light) - points
+            cos = np.einsum("ij,ij->i", normals, to_light) / np.linalg.norm(to_light, axis=1)
+            irradiance += lighting.light_intensity * np.maximum(cos, 0.0)
+        linear = np.clip(result.albedo.reshape(-1, 3)[hit] * irradiance[:, None], 0.0, 1.0)
+        expected = np.round(255.0 * linear ** (1 / 2.2))
+        assert np.abs(colour[hit] - expected).max() <= 1.0
+        assert np.all(colour[~hit] == 0)
+
+
+def test_frames_do_not_depend_on_thread_timing(model, world, waypoints) -> None:
+    first, second = SimCamera(camera(), model=model), SimCamera(camera(), model=model)
+    for q in waypoints[:3]:
+        a, _ = first.frame(world, q, stamp_nanos=0)
+        b, _ = second.frame(world, q, stamp_nanos=0)
+        np.testing.assert_array_equal(a.colour, b.colour)
+        np.testing.assert_array_equal(a.depth, b.depth)
 
 
 def test_the_arm_is_rendered_when_in_view(model, world) -> None:

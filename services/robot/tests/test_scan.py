@@ -37,7 +37,7 @@ def test_scan_is_complete_within_limits_and_looks_at_the_table() -> None:
         assert axis[2] < -0.5  # looking down
         hit = centre + axis * (0.4 - centre[2]) / axis[2]
         assert np.hypot(hit[0], hit[1]) < 0.8  # the optical axis meets the table top or its edge
-        assert 0.75 < centre[2] < 1.0  # the camera stays above the table, below the ceiling
+        assert 0.7 < centre[2] < 1.0  # the camera stays above the table, below the ceiling
 
 
 def test_scan_command_runs_through_the_bus() -> None:

@@ -56,7 +56,7 @@ def test_limits_refuse_out_of_range_commands_with_the_reason() -> None:
         assert tcp[2] > 0.3  # the hanging arm's TCP is below the base
         model = RobotModel()
         q = np.asarray(first.positions_rad)
-        lift = next(d for d in (0.3, -0.3) if model.base_from_tcp(q + [0, d, 0, 0, 0, 0])[2, 3] < tcp[2] - 0.06)
+        lift = next(d for d in (0.3, -0.3, 0.5, -0.5) if model.base_from_tcp(q + [0, d, 0, 0, 0, 0])[2, 3] < tcp[2] - 0.06)
         await refused(bus, move(first, [0, lift, 0, 0, 0, 0], 3.0), r"leaves the workspace box")
         # Within every limit, it runs.
         replies = [r async for r in bus.query(keys.robot_execute("c1"), ExecuteProgress, payload=move(first, [0.05, 0, 0, 0, 0, 0], 0.5), timeout_s=10)]
