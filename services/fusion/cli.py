@@ -1,4 +1,5 @@
-"""``telepick fuse`` and ``telepick bench registration`` (imports stay light until a command runs)."""
+"""``telepick fuse``, ``telepick bench registration`` and ``telepick bench fusion`` (imports stay
+light until a command runs)."""
 
 from __future__ import annotations
 
@@ -44,6 +45,19 @@ def add_benchmarks(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-pairs", type=int, metavar="N", help="only the first N consecutive pairs")
     p.add_argument("--stride", type=int, default=1, metavar="K", help="pair frames K apart (default 1)")
     p.set_defaults(func=_cmd_bench)
+    p = subparsers.add_parser(
+        "fusion",
+        help="the streaming service's sustained frames/s on a TUM-layout folder (InMemoryBus)",
+        description="Frames are preloaded and encoded, then published to the fusion service as fast "
+        "as it takes them (--window frames in flight); frames/s = frames / wall time.",
+    )
+    p.add_argument("datasets", type=Path, nargs="+", metavar="DATASET")
+    p.add_argument("--max-frames", type=int, metavar="N", help="stream at most N frames")
+    p.add_argument("--stride", type=int, default=1, metavar="K", help="every K-th frame (default 1)")
+    p.add_argument("--window", type=int, default=2, metavar="W", help="frames in flight, 1..3 (default 2)")
+    p.add_argument("--no-prior", action="store_true", help="strip the frames' prior")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_cmd_bench_stream)
 
 
 def _cmd_fuse(args: argparse.Namespace) -> int:
@@ -102,3 +116,32 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     from .bench import run_bench
 
     return run_bench(args.datasets, as_json=args.json, max_pairs=args.max_pairs, stride=args.stride)
+
+
+def _cmd_bench_stream(args: argparse.Namespace) -> int:
+    from telepick.errors import InputError
+
+    from .streambench import bench_stream
+
+    if args.stride < 1 or (args.max_frames is not None and args.max_frames < 1) or not 1 <= args.window <= 3:
+        raise InputError("--stride and --max-frames must be at least 1, --window 1..3")
+    results = [
+        bench_stream(path, max_frames=args.max_frames, stride=args.stride, window=args.window, use_prior=not args.no_prior)
+        for path in args.datasets
+    ]
+    if args.json:
+        sys.stdout.write(json.dumps({"benchmark": "fusion", "sequences": [r.as_dict() for r in results]}, indent=1) + "\n")
+        return 0
+    for r in results:
+        sys.stdout.write(
+            f"{r.dataset}: {r.frames_ok}/{r.frames} frames, {r.frames_per_s:.2f} frames/s "
+            f"(mean {r.mean_frame_ms:.0f} ms, p90 {r.p90_frame_ms:.0f} ms in fusion), model {r.model_points} points, "
+            f"peak RSS {r.rss_peak_mb:.0f} MB ({r.rss_before_mb:.0f} MB with the frames loaded)\n"
+        )
+        if r.rpe:
+            sys.stdout.write(
+                f"  RPE over {r.rpe['pairs']} pairs: translation RMSE {r.rpe['translation_rmse_m']:.5f} m, "
+                f"rotation RMSE {r.rpe['rotation_rmse_deg']:.4f} deg\n"
+            )
+        sys.stdout.write("  paths: " + ", ".join(f"{k} {v}" for k, v in sorted(r.paths.items())) + "\n")
+    return 0

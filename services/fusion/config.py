@@ -21,6 +21,7 @@ __all__ = [
     "PreprocessConfig",
     "RegistrationConfig",
     "StreamConfig",
+    "TrackingConfig",
 ]
 
 Vector3 = tuple[float, float, float]
@@ -35,7 +36,10 @@ class PreprocessConfig(_Section):
 
     depth_min_m: float = Field(default=0.1, ge=0, description="Nearer depth is dropped")
     depth_max_m: float = Field(default=3.0, gt=0, description="Farther depth is dropped")
-    pixel_stride: int = Field(default=1, ge=1, description="Use every k-th row and column")
+    pixel_stride: int = Field(
+        default=0, ge=0,
+        description="Use every k-th row and column; 0: about 320 columns (2 at 640x480: a 1 cm model needs no more)",
+    )
     workspace_min_m: Vector3 | None = Field(
         default=None, description="Pass-through box corner in the world frame (None: no box)"
     )
@@ -108,6 +112,70 @@ class ModelConfig(_Section):
         default="model", description="Register to the model built so far, or to the previous frame"
     )
     target_margin_m: float = Field(default=0.1, ge=0, description="Model crop margin around the frame")
+    target_reuse_translation_m: float = Field(
+        default=0.1, ge=0, description="The prepared target is reused while the camera moved less than this"
+    )
+    target_reuse_rotation_deg: float = Field(default=8.0, ge=0, description="... and turned less than this")
+    target_reuse_growth: float = Field(
+        default=0.1, ge=0, description="... and the model grew by less than this share of the target"
+    )
+
+
+class TrackingConfig(_Section):
+    """Frames with a prior (the robot's forward kinematics): the fast path first, and the prior's
+    trust region.
+
+    Tracking runs some of the scales only, on a coarser-voxel source and with few iterations:
+    the finest alone when the prior's 3-sigma displacement of the scene (``prior_sigma_*``, the
+    camera error plus the rotation error at the scene's depth) is within the finest scale's
+    correspondence distance, else the coarsest and the finest (``levels``), the coarse one only
+    where the prior overlaps the model well (``coarse_min_fitness``). A frame
+    whose prior barely overlaps the model, or whose tracked fit loses fitness against its own
+    start while below ``min_fitness``, takes the full coarse-to-fine schedule instead. Whatever
+    path ran, a result that corrects the prior by more than ``max_correction_m`` or
+    ``max_correction_deg`` (from the prior times the last frame's correction of its own prior,
+    with ``carry_bias``: the model's drift and a hand-eye error change slowly, a failure jumps)
+    is taken as a registration failure (a slide along planes, a wrong
+    minimum at little overlap): the plausible tracked result, else the prior itself, is kept.
+    ``prior_sigma_*`` make the prior a Gaussian term of the registration's objective (a maximum a
+    posteriori pose; see telepick.fusion.register).
+    """
+
+    enabled: bool = True
+    carry_bias: bool = Field(
+        default=True, description="Centre the trust region on the prior times the last frame's correction"
+    )
+    min_prior_fitness: float = Field(
+        default=0.15, ge=0, le=1, description="Fitness of the prior at the finest scale needed to track"
+    )
+    levels: list[int] = Field(
+        default=[0, 2], min_length=1, description="Scales tracking runs (indices of registration.voxel_sizes_m)"
+    )
+    max_iterations: list[int] = Field(default=[6, 10], min_length=1, description="LM iterations per tracked level")
+    coarse_min_fitness: float = Field(
+        default=0.7, ge=0, le=1, description="Below this start fitness tracking runs its last (finest) level only"
+    )
+    source_points: int = Field(default=10000, ge=100, description="Source sub-sample per tracked scale")
+    source_voxel_m: float | None = Field(
+        default=0.03, gt=0, description="Tracked source down-sampled to this voxel (None: the scale's)"
+    )
+    min_fitness: float = Field(
+        default=0.4, ge=0, le=1, description="A tracked fit below this and below its start is redone"
+    )
+    prior_sigma_m: float | None = Field(
+        default=0.003, gt=0, description="The prior's error per axis (1 sigma), metres; None: no prior term"
+    )
+    prior_sigma_deg: float = Field(default=0.3, gt=0, description="The prior's rotation error per axis, degrees")
+    max_correction_m: float = Field(default=0.03, gt=0, description="Largest believable prior error, metres")
+    max_correction_deg: float = Field(default=2.0, gt=0, description="Largest believable prior error, degrees")
+
+    @model_validator(mode="after")
+    def _levels(self) -> TrackingConfig:
+        if len(self.levels) != len(self.max_iterations):
+            raise ValueError("tracking.levels and tracking.max_iterations need one entry each")
+        if self.levels != sorted(set(self.levels)) or self.levels[0] < 0:
+            raise ValueError("tracking.levels must be increasing scale indices")
+        return self
 
 
 class MeshConfig(_Section):
@@ -135,5 +203,6 @@ class FusionSettings(ServiceSettings):
     registration: RegistrationConfig = Field(default_factory=RegistrationConfig)
     coarse: CoarseConfig = Field(default_factory=CoarseConfig)
     model: ModelConfig = Field(default_factory=ModelConfig)
+    tracking: TrackingConfig = Field(default_factory=TrackingConfig)
     mesh: MeshConfig = Field(default_factory=MeshConfig)
     stream: StreamConfig = Field(default_factory=StreamConfig)

@@ -11,6 +11,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .preprocess import query_workers
+
 __all__ = ["GrowingIndex", "close_to", "first_of_close_pairs", "near_box", "new_point_mask"]
 
 
@@ -19,15 +21,11 @@ def near_box(points: np.ndarray, box_min: np.ndarray, box_max: np.ndarray, margi
     return np.all((points >= box_min - margin_m) & (points <= box_max + margin_m), axis=1)
 
 
-def _workers(n: int) -> int:
-    return -1 if n >= 20000 else 1
-
-
 def close_to(tree: cKDTree | None, points: np.ndarray, radius_m: float) -> np.ndarray:
     """Mask of ``points`` with a point of ``tree`` closer than ``radius_m``."""
     if tree is None or tree.n == 0 or len(points) == 0:
         return np.zeros(len(points), dtype=bool)
-    distance, _ = tree.query(points, distance_upper_bound=radius_m, workers=_workers(len(points)))
+    distance, _ = tree.query(points, distance_upper_bound=radius_m, workers=query_workers(len(points)))
     return distance < radius_m
 
 

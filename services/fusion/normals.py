@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .preprocess import query_workers
+
 __all__ = ["estimate_normals", "neighbours", "smallest_eigenvectors", "solve_symmetric_3x3"]
 
 
@@ -23,7 +25,7 @@ def neighbours(
     tree's cloud unless ``self_index`` says which rows ``points`` are (a subset of the cloud).
     """
     k = min(k, tree.n)
-    _, index = tree.query(points, k=k, distance_upper_bound=radius_m, workers=-1 if len(points) >= 20000 else 1)
+    _, index = tree.query(points, k=k, distance_upper_bound=radius_m, workers=query_workers(len(points)))
     index = index.reshape(len(points), k)
     missing = index >= tree.n
     if missing.any():

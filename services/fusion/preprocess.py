@@ -24,8 +24,8 @@ __all__ = [
 
 def query_workers(n: int) -> int:
     """Threads for a k-d tree query of ``n`` points: scipy starts Python threads per call, which
-    costs more than it saves below some ten thousand points."""
-    return -1 if n >= 20000 else 1
+    costs more than it saves below some tens of thousands of points."""
+    return -1 if n >= 30000 else 1
 
 
 class FrameError(ValueError):

@@ -21,6 +21,13 @@ changes from one voxel to the next) the colour term only adds noise and can pull
 pose away, so such a target is registered on geometry alone (``sigma = 1``). A result that moves
 much farther than the correspondence distance or loses fitness against its own start is redone
 on geometry alone as well and the better fit is kept. Every result says which path it took.
+
+With a :class:`PosePrior` (the robot's forward kinematics) the objective gets the prior's
+Gaussian term ``s^2/2 * e^T Lambda e``, ``e`` = (rotation vector of ``R R_prior^T``, camera
+centre minus the prior's), ``Lambda`` the prior's information and ``s^2`` the robust variance of
+the point-to-plane residuals (which puts both terms in the same units): a maximum a posteriori
+pose. Where the points pin the pose down the prior weighs nothing; along directions the
+geometry leaves free (a floor and a wall: sliding along both) it holds the pose.
 """
 
 from __future__ import annotations
@@ -34,13 +41,16 @@ from scipy.spatial import cKDTree
 from .cloud import Cloud, transform_points
 from .config import RegistrationConfig
 from .normals import estimate_normals, neighbours, solve_symmetric_3x3
+from .preprocess import query_workers
 from .voxelize import voxel_down_sample
 
 __all__ = [
     "ColouredICP",
+    "PosePrior",
     "RegistrationResult",
     "Scale",
     "Target",
+    "TargetPyramid",
     "colour_gradients",
     "get_registration",
     "prepare_target",
@@ -68,9 +78,24 @@ class Target:
     voxel_m: float
     texture: float  # median intensity change across one voxel
     colour_informative: bool
+    packed: np.ndarray | None = None  # (N, 10) points, normals, gradients, intensity: one gather
 
     def __len__(self) -> int:
         return len(self.points)
+
+    def gathered(self, index: np.ndarray) -> np.ndarray:
+        """(M, 10) rows of points, normals, gradients and intensity at ``index``."""
+        packed = self.packed if self.packed is not None else _pack(self.points, self.normals, self.gradients, self.intensity)
+        return packed[index]
+
+
+def _pack(points: np.ndarray, normals: np.ndarray, gradients: np.ndarray, intensity: np.ndarray) -> np.ndarray:
+    packed = np.empty((len(points), 10))
+    packed[:, 0:3] = points
+    packed[:, 3:6] = normals
+    packed[:, 6:9] = gradients
+    packed[:, 9] = intensity
+    return packed
 
 
 @dataclass(frozen=True, slots=True)
@@ -84,6 +109,46 @@ class RegistrationResult:
     condition_number: float  # of the last undamped normal equations (6x6)
     path: str  # "coloured", "geometric:textureless", "coloured>geometric:fallback", ...
     converged: bool
+
+
+@dataclass(frozen=True, slots=True)
+class PosePrior:
+    """A Gaussian prior on ``target_from_source``: standard deviation per axis of the camera
+    centre (metres) and of the rotation (radians)."""
+
+    pose: np.ndarray
+    sigma_m: float
+    sigma_rad: float
+
+    def residual(self, pose: np.ndarray) -> np.ndarray:
+        """``e`` = (rotation vector of ``R R_prior^T``, ``t - t_prior``), (6,)."""
+        return np.concatenate([rotation_vector(pose[:3, :3] @ self.pose[:3, :3].T), pose[:3, 3] - self.pose[:3, 3]])
+
+    def information(self) -> np.ndarray:
+        return np.diag([self.sigma_rad**-2] * 3 + [self.sigma_m**-2] * 3)
+
+    def normal_equations(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(J^T Lambda J, J^T Lambda e, e)`` for the left increment ``exp(xi) pose``:
+        ``de_r/domega = I``, ``de_t/domega = -[t]x``, ``de_t/dt = I`` (small ``e``)."""
+        e = self.residual(pose)
+        t = pose[:3, 3]
+        jac = np.eye(6)
+        jac[3:, :3] = -np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+        info = self.information()
+        return jac.T @ info @ jac, jac.T @ info @ e, e
+
+
+def rotation_vector(rotation: np.ndarray) -> np.ndarray:
+    """Axis times angle of a rotation matrix (the SO(3) logarithm)."""
+    cos = np.clip((np.trace(rotation) - 1.0) / 2.0, -1.0, 1.0)
+    theta = float(np.arccos(cos))
+    skew = np.array([rotation[2, 1] - rotation[1, 2], rotation[0, 2] - rotation[2, 0], rotation[1, 0] - rotation[0, 1]])
+    if theta < 1e-6:
+        return 0.5 * skew
+    if np.pi - theta < 1e-6:  # half a turn: the axis from the symmetric part
+        axis = np.sqrt(np.maximum((np.diag(rotation) + 1.0) / 2.0, 0.0))
+        return theta * axis
+    return theta / (2.0 * np.sin(theta)) * skew
 
 
 def se3_exp(xi: np.ndarray) -> np.ndarray:
@@ -150,7 +215,7 @@ def prepare_target(
     """
     down = voxel_down_sample(cloud, voxel_m) if downsample else cloud
     points = down.points
-    tree = cKDTree(points)
+    tree = cKDTree(points, balanced_tree=False, compact_nodes=False)
     index = neighbours(tree, points, k=knn, radius_m=normal_radius_factor * voxel_m)
     normals = down.normals
     if normals is None:
@@ -163,8 +228,47 @@ def prepare_target(
         gradients = colour_gradients(points, normals, values, index)
         texture = float(np.median(np.linalg.norm(gradients, axis=1))) * voxel_m
     return Target(
-        points, normals, values, gradients, tree, voxel_m, texture, texture >= texture_threshold
+        points, normals, values, gradients, tree, voxel_m, texture, texture >= texture_threshold,
+        _pack(points, normals, gradients, values),
     )
+
+
+class TargetPyramid(Sequence[Target]):
+    """The prepared targets of one cloud, coarsest first, each level built when first asked for.
+
+    Levels are built from the finest up (each from the one below it, as
+    :meth:`ColouredICP.prepare_targets` does), so a registration that runs only the finest
+    scales never pays for the coarse ones. A pyramid can be kept and reused for many sources.
+    """
+
+    def __init__(self, icp: ColouredICP, cloud: Cloud) -> None:
+        self.cloud = cloud
+        self._icp = icp
+        self._voxels = sorted((s.voxel_m for s in icp.scales), reverse=True)  # coarsest first
+        self._levels: dict[int, Target] = {}
+
+    def __len__(self) -> int:
+        return len(self._voxels)
+
+    def __getitem__(self, i):  # type: ignore[override]
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(len(self)))]
+        i = range(len(self))[i]
+        if i not in self._levels:
+            finer = len(self) - 1 if i == len(self) - 1 else i + 1
+            if finer != i:
+                self[finer]  # noqa: B018 - builds the finer level first
+            level = self.cloud
+            if finer != i:
+                below = self._levels[finer]
+                level = Cloud(below.points, _colours_of(self.cloud, below), below.normals, self.cloud.viewpoint)
+            self._levels[i] = self._icp._prepare(level, self._voxels[i])
+        return self._levels[i]
+
+    @property
+    def built(self) -> int:
+        """How many levels have been prepared so far."""
+        return len(self._levels)
 
 
 class ColouredICP:
@@ -224,26 +328,36 @@ class ColouredICP:
     # Public interface -----------------------------------------------------------------------
     def prepare_targets(self, cloud: Cloud) -> list[Target]:
         """The target pyramid of ``cloud``, coarsest first; each level from the finer one."""
-        targets: list[Target] = []
-        level = cloud
-        for scale in sorted(self.scales, key=lambda s: s.voxel_m):
-            target = self._prepare(level, scale.voxel_m)
-            targets.append(target)
-            level = Cloud(target.points, _colours_of(level, target), target.normals, cloud.viewpoint)
-        return targets[::-1]
+        return list(TargetPyramid(self, cloud))
 
-    def prepare_sources(self, cloud: Cloud) -> list[tuple[np.ndarray, np.ndarray]]:
-        """(points, intensity) of ``cloud`` at each scale, coarsest first, sub-sampled."""
+    def pyramid(self, cloud: Cloud) -> TargetPyramid:
+        """The target pyramid of ``cloud``, levels prepared on first use (keep it to reuse it)."""
+        return TargetPyramid(self, cloud)
+
+    def prepare_sources(
+        self, cloud: Cloud, *, max_points: int | None = None, voxel_m: float | None = None
+    ) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(points, intensity) of ``cloud`` at each scale, coarsest first, sub-sampled to at most
+        ``max_points`` (default ``max_source_points``) by a fixed-seed random pick.
+
+        ``voxel_m`` down-samples every level to at least that voxel instead of the scale's own
+        (coarser source voxels average more pixels: fewer, less noisy points).
+        """
+        limit = self.max_source_points if max_points is None else max_points
         levels: list[tuple[np.ndarray, np.ndarray]] = []
         level = cloud
         for scale in sorted(self.scales, key=lambda s: s.voxel_m):
-            level = voxel_down_sample(level, scale.voxel_m)
+            level = voxel_down_sample(level, max(scale.voxel_m, voxel_m or 0.0))
             points, values = level.points, level.intensity()
-            if len(points) > self.max_source_points:
-                pick = np.random.default_rng(0).choice(len(points), self.max_source_points, replace=False)
+            if len(points) > limit:
+                pick = np.random.default_rng(0).choice(len(points), limit, replace=False)
                 points, values = points[pick], values[pick]
             levels.append((points, values))
         return levels[::-1]
+
+    def fitness(self, points: np.ndarray, target: Target, pose: np.ndarray) -> float:
+        """Share of ``points`` moved by ``pose`` with a target point within the scale's distance."""
+        return self._fit(points, target, pose)[0]
 
     def register(
         self, source: Cloud, target: Cloud | Sequence[Target], initial: np.ndarray | None = None
@@ -260,19 +374,38 @@ class ColouredICP:
         sources: Sequence[tuple[np.ndarray, np.ndarray]],
         targets: Sequence[Target],
         initial: np.ndarray | None = None,
+        *,
+        levels: Sequence[int] | None = None,
+        max_iterations: Sequence[int] | None = None,
+        start_fitness: float | None = None,
+        prior: PosePrior | None = None,
     ) -> RegistrationResult:
-        """Register prepared source levels against prepared target levels (both coarsest first)."""
+        """Register prepared source levels against prepared target levels (both coarsest first).
+
+        ``levels`` picks the scales to run (indices, coarsest first; default all), e.g. the
+        coarsest and the finest only for a start already close (a good prior);
+        ``max_iterations`` caps the iterations of each picked scale.
+        ``start_fitness`` is the start's fitness at the finest scale when the caller has it.
+        ``prior`` adds its Gaussian term to the objective (see the module's doc).
+        """
+        levels = list(range(len(self.scales)) if levels is None else levels)
+        if not levels or any(not 0 <= i < len(self.scales) for i in levels) or levels != sorted(set(levels)):
+            raise ValueError(f"levels {levels} must be increasing indices of the {len(self.scales)} scales")
+        if max_iterations is not None and len(max_iterations) != len(levels):
+            raise ValueError("max_iterations needs one cap per level")
         start = np.eye(4) if initial is None else np.asarray(initial, dtype=np.float64)
-        finest = targets[-1]
-        start_fitness, _ = self._fit(sources[-1][0], finest, start)
+        finest = targets[len(targets) - 1]
+        if start_fitness is None:
+            start_fitness, _ = self._fit(sources[-1][0], finest, start)
         informative = finest.colour_informative and self.sigma < 1.0
-        result = self._run(sources, targets, start, use_colour=informative)
+        run = dict(levels=levels, max_iterations=max_iterations, prior=prior)
+        result = self._run(sources, targets, start, use_colour=informative, **run)
         if not informative:
             return _with_path(result, "geometric:textureless" if self.sigma < 1.0 else "geometric")
         moved = float(np.linalg.norm(result.target_from_source[:3, 3] - start[:3, 3]))
-        limit = self.fallback_motion_factor * self.correspondence_factor * targets[0].voxel_m
+        limit = self.fallback_motion_factor * self.correspondence_factor * targets[levels[0]].voxel_m
         if moved > limit or result.fitness < start_fitness - self.fallback_fitness_drop:
-            geometric = self._run(sources, targets, start, use_colour=False)
+            geometric = self._run(sources, targets, start, use_colour=False, **run)
             better = geometric.fitness >= result.fitness or moved > limit
             chosen = geometric if better else result
             return _with_path(
@@ -299,6 +432,9 @@ class ColouredICP:
         start: np.ndarray,
         *,
         use_colour: bool,
+        levels: Sequence[int] | None = None,
+        max_iterations: Sequence[int] | None = None,
+        prior: PosePrior | None = None,
     ) -> RegistrationResult:
         sigma = self.sigma if use_colour else 1.0
         schedule = sorted(self.scales, key=lambda s: -s.voxel_m)
@@ -306,12 +442,15 @@ class ColouredICP:
         iterations = 0
         condition = float("inf")
         converged = False
-        for scale, (src, src_values), target in zip(schedule, sources, targets, strict=True):
+        levels = list(range(len(schedule)) if levels is None else levels)
+        for k, level in enumerate(levels):
+            src, src_values = sources[level]
+            cap = schedule[level].max_iterations if max_iterations is None else max_iterations[k]
             pose, used, condition, converged = self._lm(
-                src, src_values, target, pose, sigma=sigma, max_iterations=scale.max_iterations
+                src, src_values, targets[level], pose, sigma=sigma, max_iterations=cap, prior=prior
             )
             iterations += used
-        fitness, rmse = self._fit(sources[-1][0], targets[-1], pose)
+        fitness, rmse = self._fit(sources[-1][0], targets[len(targets) - 1], pose)
         path = "coloured" if use_colour else "geometric"
         return RegistrationResult(pose, fitness, rmse, iterations, condition, path, converged)
 
@@ -322,7 +461,7 @@ class ColouredICP:
         distance, _ = target.tree.query(
             transform_points(pose, points),
             distance_upper_bound=self.correspondence_factor * target.voxel_m,
-            workers=-1,
+            workers=query_workers(len(points)),
         )
         inlier = np.isfinite(distance)
         if not inlier.any():
@@ -338,6 +477,7 @@ class ColouredICP:
         *,
         sigma: float,
         max_iterations: int,
+        prior: PosePrior | None = None,
     ) -> tuple[np.ndarray, int, float, bool]:
         """LM at one scale; returns (pose, iterations, condition number, converged)."""
         max_distance = self.correspondence_factor * target.voxel_m
@@ -352,14 +492,16 @@ class ColouredICP:
         while iterations < max_iterations:
             # Correspondences: nearest target point within the scale's distance.
             moved = transform_points(pose, points)
-            distance, index = target.tree.query(moved, distance_upper_bound=max_distance, workers=-1)
-            valid = np.isfinite(distance)
-            if valid.sum() < 6:
+            distance, index = target.tree.query(
+                moved, distance_upper_bound=max_distance, workers=query_workers(len(moved))
+            )
+            valid = np.flatnonzero(distance <= max_distance)  # no neighbour: distance inf
+            if len(valid) < 6:
                 return pose, iterations, condition, False
             p = moved[valid]
-            j = index[valid]
-            q, n, d = target.points[j], target.normals[j], target.gradients[j]
-            c_q, c_p = target.intensity[j], values[valid]
+            pairs = target.gathered(index[valid])
+            q, n, d, c_q = pairs[:, 0:3], pairs[:, 3:6], pairs[:, 6:9], pairs[:, 9]
+            c_p = values[valid]
             # Residuals and robust (Huber) weights, fixed for the damped steps on these pairs.
             r_g, r_c = _residuals(p, q, n, d, c_q, c_p, sigma)
             if self.adaptive_sigma and r_c is not None:
@@ -367,16 +509,26 @@ class ColouredICP:
             w_g = sigma * _huber_weights(r_g, huber_g)
             w_c = (1.0 - sigma) * _huber_weights(r_c, huber_c) if sigma < 1.0 else None
             # Normal equations H xi = -g of the weighted least squares.
-            j_g = np.hstack([np.cross(p, n), n])
-            h = j_g.T @ (j_g * w_g[:, None])
-            g = j_g.T @ (w_g * r_g)
+            j_g = _jacobian(p, n)
+            weighted = j_g * w_g[:, None]
+            h = weighted.T @ j_g
+            g = weighted.T @ r_g
             cost = 0.5 * float(np.dot(w_g, r_g * r_g))
             if w_c is not None:
-                j_c = np.hstack([np.cross(p, d), d])
-                h += j_c.T @ (j_c * w_c[:, None])
-                g += j_c.T @ (w_c * r_c)
+                j_c = _jacobian(p, d)
+                weighted = j_c * w_c[:, None]
+                h += weighted.T @ j_c
+                g += weighted.T @ r_c
                 cost += 0.5 * float(np.dot(w_c, r_c * r_c))
-            condition = float(np.linalg.cond(h))
+            condition = float(np.linalg.cond(h))  # of the data alone: how well the points constrain
+            prior_scale = 0.0
+            if prior is not None:
+                # In the data's units: the robust variance of the point-to-plane residuals.
+                prior_scale = (1.4826 * float(np.median(np.abs(r_g)))) ** 2 + 1e-12
+                h_p, g_p, e_p = prior.normal_equations(pose)
+                h = h + prior_scale * h_p
+                g = g + prior_scale * g_p
+                cost += 0.5 * prior_scale * float(e_p @ prior.information() @ e_p)
             if mu < 0:
                 mu = self.lm_tau * float(np.max(np.diag(h)))
             # Damped steps until one lowers the cost on these correspondences (Nielsen's rule).
@@ -396,6 +548,9 @@ class ColouredICP:
                 cost_new = 0.5 * float(np.dot(w_g, r_g_new * r_g_new))
                 if w_c is not None:
                     cost_new += 0.5 * float(np.dot(w_c, r_c_new * r_c_new))
+                if prior is not None:
+                    e_new = prior.residual(increment @ pose)
+                    cost_new += 0.5 * prior_scale * float(e_new @ prior.information() @ e_new)
                 predicted = 0.5 * float(xi @ (mu * xi - g))
                 rho = (cost - cost_new) / predicted if predicted > 0 else -1.0
                 if rho > 0:
@@ -426,6 +581,19 @@ def _residuals(
     r_g = np.einsum("ij,ij->i", diff, n)
     r_c = c_q + np.einsum("ij,ij->i", diff, d) - c_p if sigma < 1.0 else None
     return r_g, r_c
+
+
+def _jacobian(p: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """(M, 6) rows ``[p x direction, direction]`` (the cross product written out: much faster
+    than ``np.cross`` on small arrays)."""
+    out = np.empty((len(p), 6))
+    px, py, pz = p[:, 0], p[:, 1], p[:, 2]
+    dx, dy, dz = direction[:, 0], direction[:, 1], direction[:, 2]
+    np.subtract(py * dz, pz * dy, out=out[:, 0])
+    np.subtract(pz * dx, px * dz, out=out[:, 1])
+    np.subtract(px * dy, py * dx, out=out[:, 2])
+    out[:, 3:] = direction
+    return out
 
 
 def _balanced_sigma(r_g: np.ndarray, r_c: np.ndarray, colour_confidence: float) -> float:

@@ -11,7 +11,10 @@ __all__ = ["voxel_down_sample", "voxel_keys"]
 
 def voxel_keys(points: np.ndarray, voxel_m: float) -> np.ndarray:
     """One int64 key per point naming its voxel (21 bits per axis, about +-10 km at 1 cm)."""
-    cells = np.floor(points / voxel_m).astype(np.int64) + (1 << 20)
+    # Shifted to positive first, so that truncation is the floor (one pass fewer than np.floor).
+    scaled = points * (1.0 / voxel_m)
+    scaled += float(1 << 20)
+    cells = scaled.astype(np.int64)
     return (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]
 
 
