@@ -30,6 +30,11 @@ class DetectionConfig(_Section):
     voxel_m: float = Field(default=0.004, gt=0, description="Working resolution of scene and templates")
     normal_radius_m: float = Field(default=0.012, gt=0)
     normal_knn: int = Field(default=16, ge=3)
+    workspace_min_m: list[float] | None = Field(
+        default=None, min_length=3, max_length=3,
+        description="Scene points outside this box (with workspace_max_m) are dropped first (None: no box)",
+    )
+    workspace_max_m: list[float] | None = Field(default=None, min_length=3, max_length=3)
     remove_plane: bool = Field(default=True, description="Drop the scene's largest plane (the table) first")
     plane_distance_m: float = Field(default=0.005, gt=0, description="Plane inlier distance")
     min_plane_fraction: float = Field(default=0.2, ge=0, le=1, description="Smaller planes are kept")

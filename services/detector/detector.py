@@ -180,6 +180,12 @@ class Detector:
         c = self.config
         points = np.asarray(points, dtype=np.float64)
         colours = None if colours is None else np.asarray(colours, np.uint8)
+        if c.workspace_min_m is not None and c.workspace_max_m is not None:
+            # A whole-cell model (fusion's): only the work surface and what stands on it.
+            inside = np.all((points >= c.workspace_min_m) & (points <= c.workspace_max_m), axis=1)
+            points = points[inside]
+            colours = None if colours is None else colours[inside]
+            normals = None if normals is None else np.asarray(normals)[inside]
         raw = downsample(points, c.refine_voxel_m, colours=colours)
         cloud = downsample(points, c.voxel_m, colours=colours, normals=normals)
         first = None
