@@ -10,6 +10,7 @@ certificates and access control, each service with its own certificate from ``ce
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
@@ -24,7 +25,7 @@ from pathlib import Path
 from .router import open_router, router_endpoints
 from .runtime import available_services
 
-__all__ = ["run_up"]
+__all__ = ["run_up", "stop_processes"]
 
 log = logging.getLogger("telepick.up")
 
@@ -118,14 +119,20 @@ def run_up(
 
 
 def _stop_all(children: Sequence[_Child]) -> None:
-    running = [c for c in children if c.process is not None and c.process.poll() is None]
-    for child in running:
-        child.process.send_signal(signal.SIGTERM)  # type: ignore[union-attr]
-    deadline = time.monotonic() + STOP_GRACE_S
-    for child in running:
+    stop_processes([(c.name, c.process) for c in children if c.process is not None])
+
+
+def stop_processes(processes: Sequence[tuple[str, subprocess.Popen[bytes]]], grace_s: float = STOP_GRACE_S) -> None:
+    """SIGTERM every running process, wait up to ``grace_s`` for all, then SIGKILL the rest."""
+    running = [(name, p) for name, p in processes if p.poll() is None]
+    for _, process in running:
+        with contextlib.suppress(ProcessLookupError):
+            process.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + grace_s
+    for name, process in running:
         try:
-            child.process.wait(max(0.1, deadline - time.monotonic()))  # type: ignore[union-attr]
+            process.wait(max(0.1, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
-            log.warning("%s did not stop in %.0f s: killing it", child.name, STOP_GRACE_S)
-            child.process.kill()  # type: ignore[union-attr]
-            child.process.wait()  # type: ignore[union-attr]
+            log.warning("%s did not stop in %.0f s: killing it", name, grace_s)
+            process.kill()
+            process.wait()

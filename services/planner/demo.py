@@ -54,6 +54,7 @@ from telepick.messages import Detections, ObjectTemplate, PointCloud
 from telepick.messages.detector import DetectRequest
 from telepick.messages.planner import PickRequest, PlaceRequest, PlanProgress
 from telepick.messages.robot_sim import World
+from telepick.up import stop_processes
 
 __all__ = ["DemoError", "choose_target", "pose_errors", "run_demo"]
 
@@ -425,20 +426,9 @@ _LIVE: set[_Processes] = set()
 
 def _stop_children(children: list[_Child]) -> None:
     """SIGTERM, a grace period, then SIGKILL."""
-    running = [c for c in children if c.process is not None and c.process.poll() is None]
     for child in children:
         child.stopping = True
-    for child in running:
-        with contextlib.suppress(ProcessLookupError):
-            child.process.send_signal(signal.SIGTERM)  # type: ignore[union-attr]
-    deadline = time.monotonic() + STOP_GRACE_S
-    for child in running:
-        try:
-            child.process.wait(max(0.1, deadline - time.monotonic()))  # type: ignore[union-attr]
-        except subprocess.TimeoutExpired:
-            log.warning("%s did not stop in %.0f s: killing it", child.name, STOP_GRACE_S)
-            child.process.kill()  # type: ignore[union-attr]
-            child.process.wait()  # type: ignore[union-attr]
+    stop_processes([(c.name, c.process) for c in children if c.process is not None], STOP_GRACE_S)
 
 
 def _terminate(signum: int, frame: object) -> None:
