@@ -9,9 +9,10 @@ move ended: 0 moving, 1 stopped on an object while opening, 2 while closing, 3 a
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 from dataclasses import dataclass
+
+from .line_client import LineClient
 
 __all__ = ["GripperError", "GripperResult", "RobotiqSocketGripper"]
 
@@ -33,45 +34,26 @@ class GripperResult:
     position: int
 
 
-class RobotiqSocketGripper:
+class RobotiqSocketGripper(LineClient):
     """Activate, open and close the 2F-85 with width, speed and force."""
 
-    def __init__(self, host: str, port: int = 63352, *, timeout_s: float = 2.0, poll_s: float = 0.02) -> None:
-        self.host, self.port, self.timeout_s, self.poll_s = host, port, timeout_s, poll_s
-        self._reader: asyncio.StreamReader | None = None
-        self._writer: asyncio.StreamWriter | None = None
-        self._lock = asyncio.Lock()
+    error = GripperError
+    name = "gripper"
 
-    # -- the wire ---------------------------------------------------------------------------
-    async def _ask(self, line: str) -> str:
-        async with self._lock:
-            for attempt in (1, 2):
-                try:
-                    if self._writer is None:
-                        self._reader, self._writer = await asyncio.wait_for(
-                            asyncio.open_connection(self.host, self.port), self.timeout_s
-                        )
-                    assert self._reader is not None
-                    self._writer.write(line.encode() + b"\n")
-                    await self._writer.drain()
-                    reply = await asyncio.wait_for(self._reader.readline(), self.timeout_s)
-                    if not reply:
-                        raise ConnectionResetError("gripper socket closed")
-                    return reply.decode(errors="replace").strip()
-                except (OSError, TimeoutError) as error:
-                    await self.close()
-                    if attempt == 2:
-                        raise GripperError(f"gripper {self.host}:{self.port}: {line!r} failed: {error}") from error
-        raise GripperError("unreachable")
+    def __init__(
+        self, host: str, port: int = 63352, *, timeout_s: float = 2.0, poll_s: float = 0.02
+    ) -> None:
+        super().__init__(host, port, timeout_s=timeout_s)
+        self.poll_s = poll_s
 
     async def set(self, **values: int) -> None:
         line = "SET " + " ".join(f"{name.upper()} {int(value)}" for name, value in values.items())
-        reply = await self._ask(line)
+        reply = await self.ask(line)
         if reply != "ack":
             raise GripperError(f"gripper refused {line!r}: {reply!r}")
 
     async def get(self, name: str) -> int:
-        reply = await self._ask(f"GET {name.upper()}")
+        reply = await self.ask(f"GET {name.upper()}")
         parts = reply.split()
         if len(parts) != 2 or parts[0] != name.upper():
             raise GripperError(f"unexpected reply to GET {name}: {reply!r}")
@@ -98,7 +80,9 @@ class RobotiqSocketGripper:
     def width_of(position: int) -> float:
         return MAX_WIDTH_M * (1.0 - position / 255.0)
 
-    async def move(self, width_m: float, speed_m_s: float, force_n: float, timeout_s: float = 5.0) -> GripperResult:
+    async def move(
+        self, width_m: float, speed_m_s: float, force_n: float, timeout_s: float = 5.0
+    ) -> GripperResult:
         """Move to ``width_m``; returns when the fingers stop (at the width or on an object)."""
         await self.activate()
         speed = round(255 * (min(max(speed_m_s, 0.02), 0.15) - 0.02) / 0.13)
@@ -112,10 +96,3 @@ class RobotiqSocketGripper:
             await asyncio.sleep(self.poll_s)
         position = await self.get("POS")
         return GripperResult(self.width_of(position), obj in (1, 2), position)
-
-    async def close(self) -> None:
-        writer, self._writer, self._reader = self._writer, None, None
-        if writer is not None:
-            writer.close()
-            with contextlib.suppress(Exception):
-                await asyncio.wait_for(writer.wait_closed(), 1.0)
