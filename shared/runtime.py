@@ -33,11 +33,30 @@ from .config import ServiceSettings, load_settings
 from .errors import ConfigError
 from .messages import Health, LogEvent, ServiceState
 
-__all__ = ["SERVICES", "BusLogHandler", "available_services", "load_service", "run_service", "serve"]
+__all__ = [
+    "SERVICES", "TWIN_ENV", "BusLogHandler", "available_services", "load_service", "run_service", "serve", "twin_env",
+]
 
 log = logging.getLogger("telepick.runtime")
 
 SERVICES = ("capture", "fusion", "detector", "objectdb", "planner", "robot", "ui")
+
+# What the embedded twin's cell needs beyond the generic defaults, as environment variables so
+# that ``telepick up``, the demo and the tests start the services alike. Detection needs the
+# parts at a few mm (fusion's 1 cm default leaves 30-80 points on each) and only the table (the
+# whole cell's walls, floor and ceiling cost the detector a minute and win nothing).
+TWIN_ENV: dict[str, dict[str, str]] = {
+    "fusion": {"TELEPICK_FUSION_MODEL__DEDUP_RADIUS_M": "0.002"},
+    "detector": {
+        "TELEPICK_DETECTOR_DETECTION__WORKSPACE_MIN_M": "[-0.6, -0.4, 0.385]",
+        "TELEPICK_DETECTOR_DETECTION__WORKSPACE_MAX_M": "[0.6, 0.4, 0.65]",
+    },
+}
+
+
+def twin_env(name: str, environ: dict[str, str]) -> dict[str, str]:
+    """``environ`` for service ``name`` on the twin: TWIN_ENV's values where ``environ`` sets none."""
+    return {**TWIN_ENV.get(name, {}), **environ}
 
 
 def load_service(name: str) -> ModuleType:

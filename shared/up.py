@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .router import open_router, router_endpoints
-from .runtime import available_services
+from .runtime import available_services, twin_env
 
 __all__ = ["run_up", "stop_processes"]
 
@@ -54,7 +54,7 @@ class _Child:
 
 
 def _service_env(listen: str, name: str, certs: Path | None) -> dict[str, str]:
-    env = {**os.environ, "TELEPICK_CONNECT": listen}
+    env = {**twin_env(name, dict(os.environ)), "TELEPICK_CONNECT": listen}
     for variable in ("TELEPICK_TLS_CA", "TELEPICK_TLS_CERT", "TELEPICK_TLS_KEY"):
         env.pop(variable, None)
     if certs is not None:

@@ -33,37 +33,55 @@ def symmetries(vertices: np.ndarray, triangles: np.ndarray | None = None, *, tol
                step_deg: float = 10.0) -> np.ndarray:
     """Discrete symmetry set ``(S, 4, 4)`` of a model, by self-registration (identity first).
 
-    Candidates are turns about each principal axis through the centroid (every ``step_deg``),
-    alone and after a half turn about another principal axis; a candidate is a symmetry when
-    every surface sample it moves lands within ``tolerance`` x the diameter of the surface
-    (a continuous symmetry comes out as its ``step_deg`` discretisation, as BOP does it).
+    Candidates are turns about each principal axis and each axis of the model's own frame
+    (CAD frames are usually aligned with the symmetry axes; a few small features can tilt the
+    principal axes off them) through the centroid, every ``step_deg``, alone and after a half
+    turn about another of those axes; a candidate is a symmetry when 98% of the surface samples
+    it moves land within ``tolerance`` x the diameter of the surface (a continuous symmetry
+    comes out as its ``step_deg`` discretisation, as BOP does it). The surface is sampled
+    densely (its spacing well under the tolerance) and probed with other samples, so sampling
+    noise does not hide a symmetry.
     """
     from scipy.spatial import cKDTree
 
     if triangles is not None:
         from telepick.objectdb.files import sample_surface
 
-        points = sample_surface(vertices, triangles, count=6000, seed=7)[0]
+        points = sample_surface(vertices, triangles, count=40000, seed=7)[0]
+        probe_all = sample_surface(vertices, triangles, count=1500, seed=11)[0]
     else:
         points = np.asarray(vertices, dtype=np.float64)
+        probe_all = points[np.random.default_rng(0).permutation(len(points))[:1500]]
     centre = points.mean(axis=0)
     local = points - centre
-    _, axes = np.linalg.eigh(local.T @ local)
+    _, principal = np.linalg.eigh(local.T @ local)
+    axes = [principal[:, i] for i in range(3)] + list(np.eye(3))
     diameter = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
     tree = cKDTree(local)
-    probe = local[np.random.default_rng(0).permutation(len(local))[:1500]]
+    probe = probe_all - centre
+    quick = probe[:200]
+    limit = tolerance * diameter
 
     def about(axis: np.ndarray, angle: float) -> np.ndarray:
         k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
         return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
 
-    candidates = [about(axes[:, i], np.radians(a)) for i in range(3) for a in np.arange(step_deg, 360, step_deg)]
-    flips = [about(axes[:, j], np.pi) for j in range(3)]
-    candidates += [r @ f for f in flips for r in candidates[:]] + flips
+    turns = [about(a, np.radians(t)) for a in axes for t in np.arange(step_deg, 360, step_deg)]
+    flips = [about(a, np.pi) for a in axes]
+    candidates = turns + [r @ f for f in flips for r in turns] + flips
     found = [np.eye(3)]
+
+    def known(rotation: np.ndarray) -> bool:  # within 3 degrees of one found
+        return any(np.trace(rotation.T @ f) > 1 + 2 * np.cos(np.radians(3)) for f in found)
+
     for rotation in candidates:
-        d, _ = tree.query(probe @ rotation.T, distance_upper_bound=tolerance * diameter * 2)
-        if np.quantile(np.minimum(d, 1.0), 0.98) < tolerance * diameter and not any(np.allclose(rotation, f, atol=1e-3) for f in found):
+        if known(rotation):
+            continue
+        d, _ = tree.query(quick @ rotation.T, distance_upper_bound=4 * limit)
+        if np.quantile(np.minimum(d, 1.0), 0.9) > 2 * limit:
+            continue
+        d, _ = tree.query(probe @ rotation.T, distance_upper_bound=2 * limit)
+        if np.quantile(np.minimum(d, 1.0), 0.98) < limit:
             found.append(rotation)
     out = np.tile(np.eye(4), (len(found), 1, 1))
     for i, rotation in enumerate(found):

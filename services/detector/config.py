@@ -82,6 +82,7 @@ class DetectionConfig(_Section):
     icp_voxels_m: list[float] = Field(default=[0.008, 0.004, 0.002], min_length=1, description="LM-ICP scales")
     icp_iterations: list[int] = Field(default=[10, 10, 10], min_length=1)
     refine_voxel_m: float = Field(default=0.002, gt=0, description="The scene kept for refinement")
+    icp_max_points: int = Field(default=600, ge=20, description="Scene points LM-ICP uses per scale")
     # Verification.
     inlier_m: float = Field(default=0.004, gt=0, description="A model point is supported within this")
     normal_agreement: float = Field(default=0.7, ge=-1, le=1, description="Least cos between supporting normals")
@@ -91,6 +92,18 @@ class DetectionConfig(_Section):
     max_rmse_m: float = Field(default=0.003, gt=0, description="Most inlier RMSE after refinement")
     max_overlap: float = Field(default=0.3, ge=0, le=1, description="Most shared scene support with a better instance")
     max_instances: int = Field(default=10, ge=1, description="Most instances of one template")
+    explained_m: float = Field(
+        default=0.008, gt=0,
+        description="Cluster points this far from the posed model explain nothing (soft: 1 - d / this)",
+    )
+    alternative_factor: float = Field(
+        default=0.05, ge=0,
+        description="Turns of a template that move 90% of it within this x diameter of itself are near-symmetries",
+    )
+    max_alternatives: int = Field(default=4, ge=0, description="Near-symmetric poses tried per kept instance")
+    alternative_min_coverage: float = Field(
+        default=0.8, ge=0, le=1, description="Only instances explaining this share of their cluster try them"
+    )
     # Cluster hypotheses (a second generator: one object per Euclidean cluster, see clusters.py).
     hough_hypotheses: bool = Field(default=True, description="The paper's generator (SHOT + Hough); off: clusters only")
     cluster_hypotheses: bool = Field(default=True, description="Also try poses per Euclidean cluster of the scene")

@@ -28,6 +28,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from telepick.fusion.cloud import Cloud, transform_points
+from telepick.fusion.preprocess import query_workers
 from telepick.fusion.register import ColouredICP, Scale
 from telepick.objectdb.segment import fit_plane_ransac
 
@@ -71,6 +72,9 @@ class PreparedTemplate:
     tree: cKDTree = field(repr=False)
     sparse: np.ndarray = field(repr=False)  # indices of a few hundred points, for quick checks
     rests: np.ndarray | None = field(default=None, repr=False)  # (F, 3, 3) stable faces laid down
+    fine: Cloud | None = field(default=None, repr=False)  # at the refinement voxel, with normals
+    cache: dict = field(default_factory=dict, repr=False, compare=False)  # its ICP target pyramid
+    alternatives: np.ndarray | None = field(default=None, repr=False)  # (S, 4, 4) near-symmetries
 
 
 @dataclass(frozen=True)
@@ -106,6 +110,7 @@ class Found:
     support: np.ndarray = field(repr=False)  # scene point indices explained by this instance
     cluster: int = -1  # the scene cluster holding it (-1: none, or one holding several objects)
     coverage: float = 0.0  # share of that cluster's points it explains
+    explained: float = 0.0  # mean over that cluster's points of 1 - distance / explained_m (>= 0)
 
 
 class Detector:
@@ -120,7 +125,7 @@ class Detector:
             adaptive_sigma=False,
             correspondence_factor=1.5,
             kernel_factor=0.5,
-            max_source_points=1500,
+            max_source_points=c.icp_max_points,
         )
 
     # Public interface -----------------------------------------------------------------------
@@ -158,6 +163,15 @@ class Detector:
         else:
             descriptors, frames = np.zeros((0, 352), np.float32), np.zeros((0, 3, 3))
         sparse = np.random.default_rng(0).permutation(len(cloud.points))[:400]
+        # The refinement's target: the template at the refinement voxel, normals signed as above.
+        fine = downsample(points, c.refine_voxel_m, normals=normals)
+        fine_normals = surface_normals(
+            fine.points, cKDTree(fine.points), radius_m=c.normal_radius_m, knn=c.normal_knn, viewpoint=None
+        )
+        reference = fine.normals if fine.normals is not None else fine.points - centre
+        fine_normals[np.einsum("ij,ij->i", fine_normals, reference) < 0] *= -1
+        fine = Cloud(fine.points, None, fine_normals)
+        alternatives = near_symmetries(cloud.points, tree, c.alternative_factor, c.max_alternatives) if describe else None
         try:
             rests = rest_rotations(cloud.points) if c.cluster_hypotheses else None
         except Exception:  # a flat or degenerate template has no hull: principal axes only
@@ -165,7 +179,7 @@ class Detector:
         return PreparedTemplate(
             name, cloud.points, normals_, cloud.colours, cloud.points[keypoints], normals_[keypoints], frames,
             descriptors, centre, cloud.points.min(axis=0), cloud.points.max(axis=0), diameter, radius,
-            frame_radius, tree, np.sort(sparse), rests,
+            frame_radius, tree, np.sort(sparse), rests, fine, alternatives=alternatives,
         )  # fmt: skip
 
     def prepare_scene(
@@ -273,7 +287,23 @@ class Detector:
         found = self._hough_instances(scene, template) if c.hough_hypotheses else []
         if c.cluster_hypotheses and scene.labels is not None:
             found += self._cluster_instances(scene, template)
-        return self.resolve(found)[: c.max_instances]
+        kept = self.resolve(found)[: c.max_instances]
+        if template.alternatives is None or not len(template.alternatives):
+            return kept
+        # Near-symmetric parts (a face flipped, a quarter turn) fit a noisy view almost as
+        # well: each kept instance's turned poses are refined too and the best explanation stays.
+        out = []
+        for instance in kept:
+            best = instance
+            if instance.cluster < 0 or instance.coverage < c.alternative_min_coverage:
+                out.append(best)  # not this template's cluster (or not one object's): no better twin
+                continue
+            for turn in template.alternatives:
+                other = self._verify(scene, template, self._refine(scene, template, instance.scene_from_model @ turn))
+                if other is not None and other.cluster == instance.cluster and _choice(other) > _choice(best):
+                    best = other
+            out.append(best)
+        return self.resolve(out)
 
     def _hough_instances(self, scene: PreparedScene, template: PreparedTemplate) -> list[Found]:
         """The paper's generator: SHOT correspondences, Hough votes, refined, verified."""
@@ -326,7 +356,7 @@ class Detector:
                 best_coarse = max(best_coarse, fitness)
                 refined = self._refine(scene, template, pose)
                 instance = self._verify(scene, template, refined)
-                if instance is not None and (best is None or instance.score > best.score):
+                if instance is not None and (best is None or _choice(instance) > _choice(best)):
                     best = instance
             if best is not None:
                 found.append(best)
@@ -480,7 +510,7 @@ class Detector:
         guessed (no normals, no viewpoint) the lines are compared instead.
         """
         moved = transform_points(pose, template.points)
-        distance, index = scene.tree.query(moved, distance_upper_bound=distance_m, workers=-1)
+        distance, index = scene.tree.query(moved, distance_upper_bound=distance_m, workers=query_workers(len(moved)))
         found = np.isfinite(distance)
         cos = np.einsum("ij,ij->i", template.normals[found] @ pose[:3, :3].T, scene.normals[index[found]])
         if not scene.oriented:  # guessed signs: only the normals' lines can be compared
@@ -496,15 +526,30 @@ class Detector:
         inside = np.all((local >= template.bbox_min - margin) & (local <= template.bbox_max + margin), axis=1)
         return np.flatnonzero(inside)
 
+    @staticmethod
+    def _fine_tree(template: PreparedTemplate) -> cKDTree:
+        """A k-d tree of the template at the refinement voxel (built once)."""
+        tree = template.cache.get("fine_tree")
+        if tree is None:
+            tree = template.cache["fine_tree"] = (
+                cKDTree(template.fine.points) if template.fine is not None else template.tree
+            )
+        return tree
+
     def _refine(self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray) -> np.ndarray:
-        """LM-ICP (fusion's, geometric) of the template onto the scene around the instance."""
-        crop = scene.raw.select(self._crop(scene, template, pose, scene.raw))
+        """LM-ICP (fusion's, geometric) of the scene points inside the instance's enlarged box
+        onto the template (scene -> model: every scene point of the instance lies on the model,
+        while the model's unseen sides have nothing to pair with); the template's target
+        pyramid is built once and kept."""
+        crop = scene.raw.points[self._crop(scene, template, pose, scene.raw)]
         if len(crop) < 20:
             return pose
-        source = Cloud(template.points, None, template.normals)
-        result = self._icp.register(source, Cloud(crop.points), initial=pose)
-        return result.target_from_source
-
+        pyramid = template.cache.get("pyramid")
+        if pyramid is None:
+            fine = template.fine if template.fine is not None else Cloud(template.points, None, template.normals)
+            pyramid = template.cache["pyramid"] = self._icp.pyramid(fine)
+        result = self._icp.register(Cloud(crop), pyramid, initial=np.linalg.inv(pose))
+        return np.linalg.inv(result.target_from_source)
 
     def _refine_on_cluster(
         self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray, label: int
@@ -515,7 +560,9 @@ class Detector:
 
         c = self.config
         if "raw_labels" not in scene.cache:
-            _, nearest = scene.tree.query(scene.raw.points, distance_upper_bound=c.voxel_m, workers=-1)
+            _, nearest = scene.tree.query(
+                scene.raw.points, distance_upper_bound=c.voxel_m, workers=query_workers(len(scene.raw.points))
+            )
             labels = np.r_[scene.labels, -1][nearest]  # far from every working point: none
             order = np.argsort(labels, kind="stable")
             bounds = np.searchsorted(labels[order], np.arange(-1, labels.max() + 2))
@@ -557,7 +604,7 @@ class Detector:
         # distances) cannot be: a solid hides what is inside it.
         near = self._crop(scene, template, pose, Cloud(scene.points))
         local = transform_points(np.linalg.inv(pose), scene.points[near])
-        d, nearest = template.tree.query(local, workers=-1)
+        d, nearest = template.tree.query(local, workers=query_workers(len(local)))
         signed = np.einsum("ij,ij->i", local - template.points[nearest], template.normals[nearest])
         inside = int(np.count_nonzero((signed < -2 * c.inlier_m) & (d > 2 * c.inlier_m)))
         violation = inside / max(inliers, 1)
@@ -565,7 +612,7 @@ class Detector:
             return None
         support = np.unique(index[supported])
         moved = transform_points(pose, template.points)
-        cluster, coverage = -1, 0.0
+        cluster, coverage, explained = -1, 0.0, 0.0
         if scene.labels is not None and len(support):
             owners = scene.labels[support]
             owners = owners[owners >= 0]
@@ -575,8 +622,9 @@ class Detector:
                 if extent <= c.cluster_extent_factor * template.diameter_m:
                     # Share of the cluster's points on the posed template's surface.
                     local = transform_points(np.linalg.inv(pose), scene.points[members])
-                    d, _ = template.tree.query(local, distance_upper_bound=1.5 * c.inlier_m, workers=1)
-                    cluster, coverage = label, float(np.isfinite(d).mean())
+                    d, _ = self._fine_tree(template).query(local, distance_upper_bound=c.explained_m, workers=1)
+                    cluster, coverage = label, float(np.mean(d <= 1.5 * c.inlier_m))
+                    explained = float(np.mean(np.clip(1.0 - d / c.explained_m, 0.0, 1.0)))
         return Found(
             template.name,
             pose,
@@ -590,12 +638,43 @@ class Detector:
             support,
             cluster,
             coverage,
+            explained,
         )
 
 
 def _choice(found: Found) -> float:
-    """How well an instance explains its cluster: template share supported x cluster share."""
-    return found.fitness * found.coverage
+    """How well an instance explains its cluster: its support x how closely it explains the
+    cluster's points (soft, so a pose a few mm better wins over its near-symmetric twin)."""
+    return found.score * (found.explained if found.cluster >= 0 else 1.0)
+
+
+def near_symmetries(points: np.ndarray, tree: cKDTree, factor: float, count: int) -> np.ndarray:
+    """Model-frame turns ``(S, 4, 4)`` (quarter and half turns about the principal axes and the
+    model's own axes, through the centroid) that move 90% of the template within ``factor`` x
+    its diameter of itself, closest first: poses a noisy view may confuse."""
+    if count == 0 or factor <= 0 or len(points) < 10:
+        return np.zeros((0, 4, 4))
+    centre = points.mean(axis=0)
+    local = points - centre
+    _, principal = np.linalg.eigh(local.T @ local)
+    diameter = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+    turns, spread = [], []
+    for axis in [principal[:, i] for i in range(3)] + list(np.eye(3)):
+        k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+        for angle in (0.5 * np.pi, np.pi, 1.5 * np.pi):
+            rotation = np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+            if any(np.trace(rotation.T @ r) > 1 + 2 * np.cos(np.radians(10)) for r in turns):
+                continue
+            d, _ = tree.query(local @ rotation.T + centre, distance_upper_bound=2 * factor * diameter, workers=1)
+            q = float(np.quantile(np.minimum(d, 1.0), 0.9))
+            if q < factor * diameter:
+                turns.append(rotation)
+                spread.append(q)
+    out = np.tile(np.eye(4), (len(turns), 1, 1))
+    for i, rotation in enumerate(turns):
+        out[i, :3, :3] = rotation
+        out[i, :3, 3] = centre - rotation @ centre
+    return out[np.argsort(spread, kind="stable")][:count]
 
 
 def _distinct(poses: np.ndarray, count: int, apart_m: float) -> list[np.ndarray]:

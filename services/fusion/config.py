@@ -108,6 +108,12 @@ class ModelConfig(_Section):
 
     dedup_radius_m: float = Field(default=0.01, gt=0, description="New points this close to the model are dropped")
     max_points: int = Field(default=2_000_000, ge=1000, description="Past this the model is thinned")
+    merge_min_translation_m: float = Field(
+        default=0.005, ge=0,
+        description="A frame is merged only once the camera moved this far (or turned, below) since the last merge: "
+        "a still camera's sensor noise would otherwise grow the model frame after frame",
+    )
+    merge_min_rotation_deg: float = Field(default=0.5, ge=0)
     target: Literal["model", "frame"] = Field(
         default="model", description="Register to the model built so far, or to the previous frame"
     )

@@ -98,6 +98,7 @@ class Fusion:
         self._prepared: _PreparedTarget | None = None
         self.target_builds = 0
         self._bias: np.ndarray | None = None  # prior^-1 pose of the last frame
+        self._merged_pose: np.ndarray | None = None  # camera pose (prior or registered) of the last merge
 
     def register_frame(self, frame: RGBDFrame) -> FrameStats:
         """Filter, register and merge one frame; a frame that cannot be used gives ``ok=False``."""
@@ -151,9 +152,16 @@ class Fusion:
             raise FrameError("registration gave a non-finite pose")
         # Into the world, inside the workspace box, duplicate-free into the model.
         in_world = down.transformed(pose)
-        added = self._merge(down, in_world, pose)
-        self._remember(pose, in_world)
+        # Whether the camera moved: by its prior where there is one (the robot's kinematics are
+        # steadier than a registration of noisy depth), else by the registered pose.
         has_prior = self.use_prior and frame.world_from_camera is not None
+        moved_by = np.asarray(frame.world_from_camera, dtype=np.float64) if has_prior else pose
+        if self._moved_since_merge(moved_by):
+            added = self._merge(down, in_world, pose)
+            self._merged_pose = moved_by
+        else:
+            added, path = 0, f"{path}>still"
+        self._remember(pose, in_world)
         self._bias = np.linalg.inv(frame.world_from_camera) @ pose if has_prior else None
         return FrameStats(
             stamp_nanos=frame.stamp_nanos,
@@ -335,6 +343,15 @@ class Fusion:
         normals = estimate_normals(down.points, index, viewpoint=np.zeros(3), centres=at) @ pose[:3, :3].T
         colours = None if in_world.colours is None else in_world.colours[candidates]
         return self.model.append(Cloud(in_world.points[candidates], colours, normals))
+
+    def _moved_since_merge(self, pose: np.ndarray) -> bool:
+        last = self._merged_pose
+        if last is None:
+            return True
+        m = self.settings.model
+        delta = np.linalg.inv(last) @ pose
+        angle = np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1.0, 1.0)))
+        return bool(np.linalg.norm(delta[:3, 3]) >= m.merge_min_translation_m or angle >= m.merge_min_rotation_deg)
 
     def _initial_guess(self, frame: RGBDFrame) -> tuple[np.ndarray, str]:
         if self.use_prior and frame.world_from_camera is not None:

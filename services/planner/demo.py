@@ -54,6 +54,7 @@ from telepick.messages import Detections, ObjectTemplate, PointCloud
 from telepick.messages.detector import DetectRequest
 from telepick.messages.planner import PickRequest, PlaceRequest, PlanProgress
 from telepick.messages.robot_sim import World
+from telepick.runtime import TWIN_ENV, twin_env
 from telepick.up import stop_processes
 
 __all__ = ["DemoError", "choose_target", "pose_errors", "run_demo"]
@@ -64,13 +65,16 @@ STOP_GRACE_S = 8.0
 START_TIMEOUT_S = 90.0  # a child imports open3d and friends on a busy machine
 
 
-# Detection needs the parts at a few mm (fusion's 1 cm default leaves 30-80 points on each) and
-# only the table (the whole cell's walls, floor and ceiling cost the detector a minute and win).
-_FUSION_ENV = {"TELEPICK_FUSION_MODEL__DEDUP_RADIUS_M": "0.002"}
-_DETECTOR_ENV = {
-    "TELEPICK_DETECTOR_DETECTION__WORKSPACE_MIN_M": "[-0.6, -0.4, 0.385]",
-    "TELEPICK_DETECTOR_DETECTION__WORKSPACE_MAX_M": "[0.6, 0.4, 0.65]",
-}
+
+def _twin_settings(name: str, model: type[Any], **overrides: Any) -> Any:
+    """A service's settings as ``telepick up`` gives them on the twin (TWIN_ENV under the environment)."""
+    saved = dict(os.environ)
+    os.environ.update(twin_env(name, saved))
+    try:
+        return model(**overrides)
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
 
 
 class DemoError(Exception):
@@ -190,7 +194,7 @@ class _InProcess(_Services):
 
     async def start(self) -> Bus:
         from telepick.detector import service as detector_service
-        from telepick.detector.config import DetectionConfig, DetectorSettings
+        from telepick.detector.config import DetectorSettings
         from telepick.fusion import service as fusion_service
         from telepick.fusion.config import FusionSettings
         from telepick.objectdb import service as objectdb_service
@@ -206,12 +210,9 @@ class _InProcess(_Services):
         robot = robot.model_copy(update={"sim": robot.sim.model_copy(update={"world": world})})
         self._start("robot", robot_service.run(robot, self.bus))
         self._start("objectdb", objectdb_service.run(ObjectDbSettings(database_path=self.workdir / "objects.sqlite"), self.bus))
-        fusion = FusionSettings()
-        fusion = fusion.model_copy(update={"model": fusion.model.model_copy(update={"dedup_radius_m": 0.002})})
-        self._start("fusion", fusion_service.run(fusion, self.bus))
+        self._start("fusion", fusion_service.run(_twin_settings("fusion", FusionSettings), self.bus))
         if not self.truth:
-            detection = DetectionConfig(workspace_min_m=[-0.6, -0.4, 0.385], workspace_max_m=[0.6, 0.4, 0.65])
-            settings = DetectorSettings(detect_on_new_model=False, detection=detection)
+            settings = _twin_settings("detector", DetectorSettings, detect_on_new_model=False)
             self._start("detector", detector_service.run(settings, self.bus))
         self._start("planner", planner_service.run(PlannerSettings(), self.bus))
         await asyncio.sleep(0)
@@ -304,8 +305,8 @@ class _Processes(_Services):
             "robot": {"TELEPICK_ROBOT_DRIVER": "sim", "TELEPICK_ROBOT_SIM__WORLD__SEED": str(self.seed),
                       "TELEPICK_ROBOT_SIM__WORLD__OBJECT_COUNT": str(self.objects)},
             "objectdb": {"TELEPICK_OBJECTDB_DATABASE_PATH": str(self.workdir / "objects.sqlite")},
-            "fusion": _FUSION_ENV,
-            "detector": {"TELEPICK_DETECTOR_DETECT_ON_NEW_MODEL": "false", **_DETECTOR_ENV},
+            "fusion": TWIN_ENV["fusion"],
+            "detector": {"TELEPICK_DETECTOR_DETECT_ON_NEW_MODEL": "false", **TWIN_ENV["detector"]},
             "capture": {"TELEPICK_CAPTURE_SOURCE": "sim"},
         }  # fmt: skip
         env.update(extra.get(name, {}))

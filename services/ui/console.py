@@ -42,11 +42,11 @@ from telepick.messages import (
 )
 from telepick.messages.detector import DetectRequest
 from telepick.messages.objectdb import ObjectChange
+from telepick.messages.planner import PickRequest, PlaceRequest, PlanProgress
 from telepick.messages.robot_sim import ExecuteProgress
 
 from .config import UiSettings
 from .display import decimate_cloud, decimate_mesh, pack_frame
-from .planner_link import describe_reply, planner_models
 
 __all__ = ["Console", "Outbox", "plain_error"]
 
@@ -700,24 +700,23 @@ class Console:
         )
 
     async def _planner_request(self, label: str, selector: str, payload: Any, timeout_s: float) -> bool:
-        models = planner_models()
         problem = self._not_running("planner")
         if problem:
             raise InputError(problem)
         outcome = None
         self.planner_text = f"{label}: planning"
-        async for reply in self.bus.query(selector, models.reply, payload=payload, timeout_s=timeout_s):
-            described = describe_reply(reply)
-            self.planner_text = f"{label}: {described.text}"
-            self._progress(f"{label}: {described.text}", described.fraction)
-            if described.final:
-                outcome = described
+        async for reply in self.bus.query(selector, PlanProgress, payload=payload, timeout_s=timeout_s):
+            text = " - ".join(part for part in (reply.step.replace("_", " "), reply.message) if part) or reply.state
+            self.planner_text = f"{label}: {text}"
+            self._progress(f"{label}: {text}")
+            if reply.state in ("succeeded", "failed"):
+                outcome = reply
         if outcome is None:
             self.planner_text = f"{label}: no answer"
             raise InputError("the planner did not finish in time")
-        self.planner_text = f"{label}: {outcome.text}"
-        if not outcome.ok:
-            raise InputError(outcome.text)
+        self.planner_text = f"{label}: {outcome.state}"
+        if outcome.state != "succeeded":
+            raise InputError(outcome.message or f"{label} failed")
         return True
 
     async def _pick(self, command: dict[str, Any]) -> None:
@@ -725,11 +724,9 @@ class Console:
         found = {d.instance_id for d in self.detections.detections} if self.detections else set()
         if instance not in found:
             raise InputError("choose a detected instance in the pick list first (Initialization finds them)")
-        models = planner_models()
         self._progress(f"Pick Up: asking the planner for {instance}")
-        await self._planner_request(
-            "Pick Up", keys.planner_pick(self.cell), models.pick_request(instance), self.settings.tasks.pick_timeout_s
-        )
+        request = PickRequest(stamp_nanos=time.time_ns(), instance_id=instance)
+        await self._planner_request("Pick Up", keys.planner_pick(self.cell), request, self.settings.tasks.pick_timeout_s)
         self.picked = instance
         self.broadcast(_json({"type": "picked", "id": instance}))
         self.say(f"Picked {instance}.")
@@ -739,12 +736,9 @@ class Console:
         if target is None:
             raise InputError("click a surface in the model to choose where the object goes")
         self.set_target(target)
-        models = planner_models()
         self._progress("Place: asking the planner")
-        await self._planner_request(
-            "Place", keys.planner_place(self.cell), models.place_request(list(target), self.picked),
-            self.settings.tasks.place_timeout_s,
-        )  # fmt: skip
+        request = PlaceRequest(stamp_nanos=time.time_ns(), target_in_world=np.asarray(target, dtype=np.float64))
+        await self._planner_request("Place", keys.planner_place(self.cell), request, self.settings.tasks.place_timeout_s)
         self.say(f"Placed {self.picked or 'the object'} at ({', '.join(f'{v:.3f}' for v in target)}) m.")
         self.broadcast(_json({"type": "placed", "id": self.picked, "target": list(target)}))
         self.picked = None

@@ -88,3 +88,19 @@ def test_a_crashing_service_is_reported() -> None:
 def test_unknown_service_is_refused() -> None:
     with pytest.raises(ConfigError, match="unknown service"):
         load_service("teleporter")
+
+
+def test_twin_env_fills_in_what_the_environment_does_not_set() -> None:
+    from telepick.detector.config import DetectorSettings
+    from telepick.runtime import twin_env
+
+    env = twin_env("fusion", {"TELEPICK_FUSION_MODEL__DEDUP_RADIUS_M": "0.005", "PATH": "/bin"})
+    assert env["TELEPICK_FUSION_MODEL__DEDUP_RADIUS_M"] == "0.005" and env["PATH"] == "/bin"
+    assert twin_env("robot", {}) == {}
+    # every twin value is a valid setting of its service
+    detector = twin_env("detector", {})
+    with pytest.MonkeyPatch.context() as patch:
+        for name, value in detector.items():
+            patch.setenv(name, value)
+        box = DetectorSettings().detection
+    assert box.workspace_min_m == [-0.6, -0.4, 0.385] and box.workspace_max_m == [0.6, 0.4, 0.65]

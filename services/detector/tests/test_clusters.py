@@ -22,3 +22,55 @@ def test_euclidean_clusters_separate_blobs_and_drop_noise() -> None:
     assert labels[-1] == -1
     assert len(set(labels[:-1])) == 3
     assert all(len(set(labels[i * 200 : (i + 1) * 200])) == 1 for i in range(3))
+
+
+def test_near_symmetries_of_a_box_are_its_half_turns() -> None:
+    from scipy.spatial import cKDTree
+
+    from telepick.detector.detector import near_symmetries
+
+    # A 8 x 5 x 3 cm box's surface: half turns about its axes map it onto itself, quarter turns do not.
+    rng = np.random.default_rng(0)
+    size = np.array([0.08, 0.05, 0.03])
+    points = rng.uniform(-0.5, 0.5, (6000, 3)) * size
+    axis = rng.integers(0, 3, len(points))
+    points[np.arange(len(points)), axis] = np.sign(rng.uniform(-1, 1, len(points))) * size[axis] / 2
+    turns = near_symmetries(points, cKDTree(points), 0.05, 6)
+    angles = np.degrees(np.arccos(np.clip((np.trace(turns[:, :3, :3], axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    assert len(turns) == 3
+    assert np.allclose(angles, 180.0, atol=1.0)
+    assert np.allclose(turns[:, :3, 3], 0.0, atol=2e-3)  # about the centre
+
+
+def test_twin_fused_scan_every_part_found_where_it_lies() -> None:
+    """Full detection on a fused twin scan (the demo's setting) against the twin's truth."""
+    from scipy.spatial import cKDTree
+
+    from telepick.detector.detector import Detector
+    from telepick.detector.scenes import make_scene
+    from telepick.objectdb.files import load_model
+    from telepick.robot.assets import asset_path, object_catalogue, read_mesh
+
+    scene = make_scene(seed=1, objects=3, kind="fused", elevation_deg=50.0)
+    detector = Detector()
+    catalogue = object_catalogue()
+    names = sorted({o.name for o in scene.objects})
+    templates = []
+    for name in names:
+        model = load_model(asset_path(catalogue[name]))
+        templates.append(detector.prepare_template(name, model.points, normals=model.normals))
+    prepared = detector.prepare_scene(scene.points, colours=scene.colours, normals=scene.normals)
+    found = detector.detect(prepared, templates)
+    assert len(found) == len(scene.objects)  # no false positives
+    for obj in scene.objects:
+        vertices = read_mesh(asset_path(catalogue[obj.name]))[0]
+        diameter = float(np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0)))
+        truth = vertices @ obj.world_from_object[:3, :3].T + obj.world_from_object[:3, 3]
+        mine = [f for f in found if f.name == obj.name]
+        assert mine, f"{obj.name} not found"
+        # ADD-S: the detected surface lies on the true one (a symmetric twin would be fine to pick).
+        errors = [
+            float(cKDTree(truth).query(vertices @ f.scene_from_model[:3, :3].T + f.scene_from_model[:3, 3])[0].mean())
+            for f in mine
+        ]
+        assert min(errors) < 0.02 * diameter, (obj.name, errors)

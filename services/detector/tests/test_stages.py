@@ -128,3 +128,17 @@ def test_normal_orientation_is_made_consistent() -> None:
     oriented = orient_consistently(flipped, index)
     agree = np.einsum("ij,ij->i", oriented, normals)
     assert np.all(agree > 0.99) or np.all(agree < -0.99)  # one global sign for the whole surface
+
+
+def test_symmetries_find_a_half_turn_off_the_principal_axes() -> None:
+    """tless_obj_23 is symmetric under a half turn about its own y axis (a few small features
+    tilt its principal axes off it); tless_obj_09 has no symmetry."""
+    from telepick.detector.bench import symmetries
+    from telepick.robot.assets import asset_path, object_catalogue, read_mesh
+
+    catalogue = object_catalogue()
+    syms = symmetries(*read_mesh(asset_path(catalogue["tless_obj_23"])))
+    half_turn_y = np.diag([-1.0, 1.0, -1.0])
+    assert np.allclose(syms[0], np.eye(4))
+    assert any(np.trace(s[:3, :3].T @ half_turn_y) > 2.99 for s in syms[1:])
+    assert len(symmetries(*read_mesh(asset_path(catalogue["tless_obj_09"])))) == 1

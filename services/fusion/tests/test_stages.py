@@ -133,3 +133,29 @@ def test_rpe_is_zero_for_the_truth_and_sees_a_step() -> None:
     shifted[3:, 0, 3] += 0.02  # one relative motion off by 2 cm
     rpe = rpe_from_trajectories(poses, shifted)
     assert rpe.pairs == 4 and rpe.translation_rmse_m == pytest.approx(0.01, rel=1e-6)
+
+
+def test_a_still_camera_does_not_grow_the_model(kitchen) -> None:
+    """Noisy copies of one view are registered but not merged; the camera moving merges again."""
+    from telepick.fusion.config import FusionSettings
+    from telepick.fusion.fusion import Fusion
+
+    fusion = Fusion(FusionSettings(model={"dedup_radius_m": 0.002}))
+    still = load_frame(kitchen, 0)
+    pose = kitchen.groundtruth[kitchen.frames[0].timestamp]
+    rng = np.random.default_rng(6)
+    stats = []
+    for sequence in range(4):
+        noise = rng.integers(-3, 4, still.depth.shape) * (still.depth > 0)  # +-3 mm of depth noise
+        depth = (still.depth.astype(np.int32) + noise).astype(np.uint16)
+        frame = still.model_copy(update={"sequence": sequence, "depth": depth, "world_from_camera": pose})
+        stats.append(fusion.register_frame(frame))
+    assert all(s.ok for s in stats), [s.reason for s in stats]
+    assert [s.path.endswith(">still") for s in stats] == [False, True, True, True]
+    assert stats[-1].model_points == stats[0].model_points
+    moved = load_frame(kitchen, 10)
+    moved_stats = fusion.register_frame(
+        moved.model_copy(update={"sequence": 9, "world_from_camera": kitchen.groundtruth[kitchen.frames[10].timestamp]})
+    )
+    assert moved_stats.ok and not moved_stats.path.endswith(">still")
+    assert moved_stats.model_points > stats[-1].model_points

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 import os
 import shutil
 import socket
@@ -23,12 +24,21 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from telepick import keys
 from telepick.bus import ZenohBus
 from telepick.config import BusSettings
-from telepick.messages import Detection, Detections, ObjectTemplate, StopCommand, World
+from telepick.messages import (
+    Detection,
+    Detections,
+    ObjectChange,
+    ObjectTemplate,
+    StopCommand,
+    World,
+)
+from telepick.runtime import twin_env
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
@@ -40,9 +50,10 @@ if chromium_path() is None:
     pytest.skip("no Chromium (apt-get install chromium)", allow_module_level=True)
 
 BUTTONS = ["Scan", "Initialization", "Reconstruction", "Select", "Pick Up", "Place", "Stop"]
-SERVICES = ["robot", "capture", "fusion", "objectdb", "detector"]
+SERVICES = ["robot", "capture", "fusion", "objectdb", "detector", "planner"]
+log = logging.getLogger(__name__)
 REPO = Path(__file__).resolve().parents[3]
-INITIALIZE_S = 30
+DETECT_S = 300  # the detector's answer to Initialization, on two loaded cores
 
 
 def _free_port() -> int:
@@ -88,9 +99,8 @@ def twin(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     processes = []
     for name in SERVICES:
         log = open(tmp / f"{name}.log", "wb")  # noqa: SIM115 - closed with the process
-        processes.append(
-            (subprocess.Popen([sys.executable, "-m", "telepick.cli", "run", name, "--connect", endpoint], stderr=log, env=env), log)
-        )
+        command = [sys.executable, "-m", "telepick.cli", "run", name, "--connect", endpoint]
+        processes.append((subprocess.Popen(command, stderr=log, env=twin_env(name, env)), log))
     try:
         yield endpoint
     finally:
@@ -156,10 +166,81 @@ async def _put_templates(bus: ZenohBus) -> list[str]:
     return names
 
 
+async def _activity(page: Any, text: str, timeout_s: float) -> None:
+    """Wait until the activity list says ``text``; on a timeout, fail with what it says."""
+    try:
+        await page.wait_for_function(
+            "(t) => document.getElementById('activity').textContent.includes(t)", arg=text, timeout=timeout_s * 1000
+        )
+    except playwright_api.TimeoutError:
+        raise AssertionError(f"no {text!r} in the activity: {await page.locator('#activity').inner_text()}") from None
+
+
+async def _first(replies: Any) -> Any:
+    async for reply in replies:
+        return reply
+    raise AssertionError("no reply")
+
+
+async def _world_now(bus: ZenohBus) -> World:
+    """The twin's current world (it is published at 10 Hz, so the next one is current)."""
+    subscription = bus.subscribe(keys.sim_world(bus.cell), World)
+    try:
+        return await subscription.next(10)
+    finally:
+        subscription.close()
+
+
+def _body_corners(body: Any) -> np.ndarray:
+    from telepick.robot.assets import asset_path, read_mesh
+
+    vertices, _ = read_mesh(asset_path(body.mesh))
+    pose = np.asarray(body.world_from_body)
+    return vertices @ pose[:3, :3].T + pose[:3, 3]
+
+
+def _top_centre(body: Any) -> list[float]:
+    """A point on top of a body, where a click in the left view lands on it."""
+    corners = _body_corners(body)
+    centre = (corners.min(axis=0) + corners.max(axis=0)) / 2
+    near = corners[np.linalg.norm(corners[:, :2] - centre[:2], axis=1) < 0.015]
+    return [float(centre[0]), float(centre[1]), float((near if len(near) else corners)[:, 2].max())]
+
+
+def _free_table_spot(points: np.ndarray, body: Any) -> np.ndarray:
+    """A place on the table, in reach, clear of every other object in the model."""
+    from telepick.planner.demo import choose_target
+
+    corners = _body_corners(body)
+    radius = float(np.linalg.norm(corners.max(axis=0)[:2] - corners.min(axis=0)[:2]) / 2)
+    occupied = np.asarray(points, dtype=float)
+    occupied = occupied[occupied[:, 2] > 0.41][:, :2]
+    own = np.linalg.norm(occupied - corners.mean(axis=0)[:2], axis=1) > radius + 0.02
+    xy = choose_target(occupied[own], radius_m=radius, avoid_xy=[], rng=np.random.default_rng(0))
+    assert xy is not None, "no free spot on the table"
+    return np.array([xy[0], xy[1], 0.40])
+
+
+def _well_detected(found: Detections, world: World) -> str | None:
+    """The detected instance nearest to the twin's truth for its part, if within 1 cm."""
+    best, best_mm = None, 10.0
+    for detection in found.detections:
+        for body in world.bodies:
+            if body.mesh and Path(body.mesh).stem == detection.name:
+                error = np.linalg.norm(np.asarray(detection.world_from_object)[:3, 3] - np.asarray(body.world_from_body)[:3, 3])
+                if error * 1000 < best_mm:
+                    best, best_mm = detection.instance_id, error * 1000
+    return best
+
+
+async def _click_world(page: Any, point: Any) -> None:
+    """A left click in the left view where a world point appears."""
+    spot = await page.evaluate("(p) => window.telepick.project(p)", [float(v) for v in point])
+    await page.mouse.click(spot["x"], spot["y"])
+
+
 async def _ground_truth(bus: ZenohBus) -> Detections:
     """Detections at the twin's true object poses (what a perfect detector would say)."""
-    import numpy as np
-
     from telepick.robot.assets import asset_path, read_mesh
 
     world = await bus.subscribe(keys.sim_world(bus.cell), World).next(10)
@@ -196,7 +277,7 @@ def test_operator_workflow_in_headless_chromium(twin: str, artifacts: Path, tmp_
     async def main() -> None:
         settings = UiSettings(
             http={"port": 0}, bus=BusSettings(connect=[twin]),
-            tasks={"scan_speed": 1.0, "initialize_timeout_s": INITIALIZE_S},
+            tasks={"scan_speed": 1.0, "initialize_timeout_s": DETECT_S},
         )  # fmt: skip
         ui_bus = ZenohBus.open(settings.bus)
         probe = ZenohBus.open(settings.bus)
@@ -245,42 +326,86 @@ def test_operator_workflow_in_headless_chromium(twin: str, artifacts: Path, tmp_
                 assert filled > 0.3 and filled > empty + 0.15, (empty, filled)
                 assert console.cloud is not None and len(console.cloud.points) > 10_000
 
-                # Initialization -> the pick list and the right view. On two shared cores the
-                # detector may need minutes; past INITIALIZE_S the console must say so in plain
-                # words, and the twin's ground truth stands in for its detections.
+                # Select on one object: the form stores a template cut out of the model in objectdb
+                # (removed again afterwards, so that Initialization detects the mesh templates).
+                world = await probe.subscribe(keys.sim_world(probe.cell), World).next(10)
+                part = next(b for b in world.bodies if b.mesh)
+                await page.get_by_role("button", name="Select", exact=True).click()
+                await _click_world(page, _top_centre(part))
+                await page.wait_for_selector("#select-form[open]", timeout=5_000)
+                await page.fill("#sel-name", "selected_part")
+                await page.fill("#sel-material", "stainless steel")
+                await page.fill("#sel-colour", "grey")
+                await shot(page, "select_form")
+                await page.click("#sel-store")
+                await _activity(page, "Stored template selected_part", 60)
+                selected = await _first(probe.query(keys.objectdb_object(probe.cell, "selected_part"), ObjectTemplate, timeout_s=10))
+                assert selected.material == "stainless steel" and len(selected.points) > 100
+                # the segment is the part, not the table under it nor its neighbour: its outline
+                # within 2 cm of the part's on each side (a 320x240 scan smears edges by ~1 cm)
+                part_extent = np.ptp(_body_corners(part), axis=0)
+                spread = np.percentile(selected.points, 95, axis=0) - np.percentile(selected.points, 5, axis=0)
+                assert np.all(spread[:2] < part_extent[:2] + 0.04), (selected.points.shape, spread, part_extent)
+                assert np.all(spread[:2] > 0.5 * part_extent[:2]), (spread, part_extent)
+                await _first(probe.query(keys.objectdb_delete(probe.cell, "selected_part"), ObjectChange, timeout_s=10))
+
+                # Initialization -> the pick list and the right view, from the real detector's
+                # answer, however long two shared cores take; only if it found nothing does the
+                # twin's ground truth stand in (the detector is scored in its own tests).
+                answers = probe.subscribe(keys.detector_detections(probe.cell), Detections)
                 await page.get_by_role("button", name="Initialization", exact=True).click()
                 await page.wait_for_function("window.telepick.state.status?.task", timeout=10_000)
                 await page.wait_for_function(
                     "/Initialization: .* \\d+ s/.test(document.getElementById('task-text').textContent)", timeout=10_000
                 )  # the elapsed time shows while it works
-                await _idle(page, INITIALIZE_S + 15)
-                activity = await page.locator("#activity").inner_text()
-                if await page.locator("#picklist li[data-id]").count() == 0:
-                    assert f"no answer within {INITIALIZE_S} s" in activity, activity
-                    probe.publish(keys.detector_detections(probe.cell), await _ground_truth(probe))
+                answer = await answers.next(DETECT_S)
+                await _idle(page, 30)
+                chosen = _well_detected(answer, world)
+                if chosen is None:
+                    log.warning("the detector found no object within 1 cm: the twin's truth stands in")
+                    truth = await _ground_truth(probe)
+                    probe.publish(keys.detector_detections(probe.cell), truth)
+                    chosen = truth.detections[0].instance_id
                 await page.wait_for_function("document.querySelectorAll('#picklist li[data-id]').length > 0", timeout=10_000)
                 await asyncio.sleep(1.0)
                 await shot(page, "initialized")
 
                 # Reconstruction -> the mesh replaces the cloud
                 await page.get_by_role("button", name="Reconstruction", exact=True).click()
-                await page.wait_for_function("window.telepick.state.status?.task", timeout=10_000)
-                await _idle(page, 120)
+                await _activity(page, "Reconstruction done", 180)
                 await page.wait_for_function("window.telepick.state.mesh !== null", timeout=10_000)
                 await asyncio.sleep(0.5)
                 await shot(page, "reconstructed")
                 assert await _canvas_filled(page, [0.0, 0.0, 0.4]) > 0.3
 
-                # Pick Up on the first detected instance: the planner's job
-                await page.locator("#picklist li[data-id]").first.click()
+                # Pick Up on the first detected instance: the robot moves and the twin's object
+                # ends up in the gripper.
+                await page.locator(f'#picklist li[data-id="{chosen}"]').click()
+                joints_before = await page.evaluate("window.telepick.state.lastRobot.q")
                 await page.get_by_role("button", name="Pick Up", exact=True).click()
-                await asyncio.sleep(1.0)
-                await _idle(page, 180)
-                await shot(page, "pick_up")
-                activity = await page.locator("#activity").inner_text()
-                if "planner" in activity.lower() and "failed" in activity.lower():
-                    pass  # no planner yet: the operator is told so in plain words (checked below)
-                assert "Pick Up" in activity
+                await _activity(page, f"Picked {chosen}", 240)
+                await shot(page, "picked_up")
+                held = await _world_now(probe)
+                assert held.holding is not None, "the twin's gripper holds nothing after Pick Up"
+                held_body = next(b for b in held.bodies if b.name == held.holding)
+                assert Path(held_body.mesh).stem == chosen.split("#")[0], (held_body.mesh, chosen)
+                joints_after = await page.evaluate("window.telepick.state.lastRobot.q")
+                assert np.max(np.abs(np.subtract(joints_after, joints_before))) > 0.05
+
+                # Place: a click on a free spot of the table chooses the target, Place puts the
+                # object there.
+                target = _free_table_spot(console.cloud.points, held_body)
+                await _click_world(page, target)
+                await page.wait_for_function("window.telepick.state.target !== null", timeout=5_000)
+                clicked = np.asarray(await page.evaluate("window.telepick.state.target"))
+                assert np.linalg.norm(clicked[:2] - target[:2]) < 0.03, (clicked, target)
+                await page.get_by_role("button", name="Place", exact=True).click()
+                await _activity(page, f"Placed {chosen}", 240)
+                await shot(page, "placed")
+                placed = await _world_now(probe)
+                assert placed.holding is None
+                body = next(b for b in placed.bodies if b.name == held.holding)
+                assert np.linalg.norm(np.asarray(body.world_from_body)[:2, 3] - clicked[:2]) < 0.02
 
                 # Stop reaches the robot at once
                 await page.get_by_role("button", name="Stop", exact=True).click()
@@ -297,4 +422,4 @@ def test_operator_workflow_in_headless_chromium(twin: str, artifacts: Path, tmp_
             await probe.close()
 
     asyncio.run(main())
-    assert len(shots) == 7
+    assert len(shots) == 9
