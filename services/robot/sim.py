@@ -33,6 +33,8 @@ __all__ = ["GraspRegion", "SimDriver"]
 
 log = logging.getLogger("telepick.robot")
 
+STALL_LOG_PERIOD_S = 30.0
+
 
 @dataclass(frozen=True)
 class GraspRegion:
@@ -100,6 +102,8 @@ class SimDriver(RobotDriver):
         self._clock = clock
         self._epoch_nanos = time.time_ns() if epoch_nanos is None else epoch_nanos
         self._wall_start: float | None = None
+        self._stalls = 0
+        self._stall_logged_at = -STALL_LOG_PERIOD_S
         self._motion: _Motion | None = None
         self._gripper: _GripperMotion | None = None
         self.cycles = 0
@@ -347,7 +351,14 @@ class SimDriver(RobotDriver):
             return
         behind = (self._clock() - self._wall_start) - self.time_s
         if behind > 0.25:  # the loop stalled (e.g. a busy machine): skip ahead, do not race
-            log.warning("control loop fell %.0f ms behind; skipping ahead", behind * 1000)
+            self._stalls += 1
+            now = self._clock()
+            if now - self._stall_logged_at >= STALL_LOG_PERIOD_S:  # a busy machine stalls often: say it now and then
+                log.warning(
+                    "control loop fell %.0f ms behind (%d stalls since the last report); motion paused, not raced",
+                    behind * 1000, self._stalls,
+                )  # fmt: skip
+                self._stall_logged_at, self._stalls = now, 0
             self._wall_start += behind - self.dt
             behind = self.dt
         for _ in range(int(behind / self.dt)):

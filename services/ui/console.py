@@ -408,6 +408,23 @@ class Console:
         ]
         return _json({"type": "world", "version": world.version, "holding": world.holding, "bodies": bodies})
 
+    def _moved(self, instance_id: str, world_from_object: np.ndarray) -> None:
+        """The right view follows a placed object: its instance at the pose it was set down."""
+        if self.detections is None:
+            return
+        moved = []
+        for d in self.detections.detections:
+            if d.instance_id == instance_id:
+                step = world_from_object @ np.linalg.inv(np.asarray(d.world_from_object))
+                lo, hi = np.asarray(d.bbox_min_m), np.asarray(d.bbox_max_m)
+                corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+                corners = corners @ step[:3, :3].T + step[:3, 3]
+                d = d.model_copy(update={
+                    "world_from_object": world_from_object, "bbox_min_m": corners.min(axis=0), "bbox_max_m": corners.max(axis=0),
+                })  # fmt: skip
+            moved.append(d)
+        self.on_detections(self.detections.model_copy(update={"detections": moved}))
+
     def _detections_json(self) -> str:
         found = self.detections
         assert found is not None
@@ -699,7 +716,7 @@ class Console:
             "press Initialization to find it in the cell."
         )
 
-    async def _planner_request(self, label: str, selector: str, payload: Any, timeout_s: float) -> bool:
+    async def _planner_request(self, label: str, selector: str, payload: Any, timeout_s: float) -> PlanProgress:
         problem = self._not_running("planner")
         if problem:
             raise InputError(problem)
@@ -717,7 +734,7 @@ class Console:
         self.planner_text = f"{label}: {outcome.state}"
         if outcome.state != "succeeded":
             raise InputError(outcome.message or f"{label} failed")
-        return True
+        return outcome
 
     async def _pick(self, command: dict[str, Any]) -> None:
         instance = str(command.get("instance_id", ""))
@@ -738,7 +755,9 @@ class Console:
         self.set_target(target)
         self._progress("Place: asking the planner")
         request = PlaceRequest(stamp_nanos=time.time_ns(), target_in_world=np.asarray(target, dtype=np.float64))
-        await self._planner_request("Place", keys.planner_place(self.cell), request, self.settings.tasks.place_timeout_s)
+        outcome = await self._planner_request("Place", keys.planner_place(self.cell), request, self.settings.tasks.place_timeout_s)
+        if outcome.world_from_object is not None and self.picked is not None:
+            self._moved(self.picked, np.asarray(outcome.world_from_object))
         self.say(f"Placed {self.picked or 'the object'} at ({', '.join(f'{v:.3f}' for v in target)}) m.")
         self.broadcast(_json({"type": "placed", "id": self.picked, "target": list(target)}))
         self.picked = None

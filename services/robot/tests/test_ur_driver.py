@@ -108,7 +108,11 @@ def test_ur_driver_executes_a_planned_trajectory_stops_and_grips(emulator) -> No
         bus.publish(keys.robot_stop("c1"), StopCommand(stamp_nanos=0, reason="operator"))
         rest = [r async for r in replies]
         assert rest[-1].state is ExecuteState.STOPPED and 0 < rest[-1].fraction < 0.9
-        await asyncio.sleep(0.3)
+        # the arm comes to rest (0.1 s at 10 rad/s^2 on a quiet machine; a loaded one lags)
+        for _ in range(30):
+            await asyncio.sleep(0.1)
+            if np.abs(emulator.status()["qd"]).max() == 0.0:
+                break
         assert np.abs(emulator.status()["qd"]).max() == 0.0
         # The gripper through the URCap socket: closes on an object 40 mm wide.
         assert emulator.control("gripper_object 0.04") == "ok"

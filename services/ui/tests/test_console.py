@@ -165,3 +165,49 @@ def test_plain_error_drops_the_key_and_internal_prefix() -> None:
     error = QueryError("telepick/c1/detector/initialize: no model of the cell yet: scan first")
     assert plain_error(error) == "No model of the cell yet: scan first"
     assert plain_error(QueryError("telepick/c1/fusion/mesh: internal error: boom")) == "Boom"
+
+
+def test_pick_and_place_ask_the_planner_and_the_right_view_follows() -> None:
+    from telepick.messages import PickRequest, PlaceRequest, PlanProgress
+
+    async def main() -> None:
+        bus = InMemoryBus()
+        console = Console(UiSettings(), bus)
+        console.alive["planner"] = True
+        placed_at = np.eye(4)
+        placed_at[:3, 3] = [0.2, -0.1, 0.43]
+        asked: list[Any] = []
+
+        async def pick(request: Request) -> Any:
+            asked.append(request.decode(PickRequest))
+            yield PlanProgress(stamp_nanos=1, action="pick", step="approach", state="running")
+            yield PlanProgress(stamp_nanos=2, action="pick", state="succeeded")
+
+        async def place(request: Request) -> Any:
+            asked.append(request.decode(PlaceRequest))
+            if len(asked) > 2:
+                yield PlanProgress(stamp_nanos=4, action="place", state="failed", message="no free surface below the target")
+            else:
+                yield PlanProgress(stamp_nanos=3, action="place", state="succeeded", world_from_object=placed_at)
+
+        bus.serve(keys.planner_pick("c1"), pick)
+        bus.serve(keys.planner_place("c1"), place)
+        console.on_detections(Detections(stamp_nanos=5, detections=[Detection(
+            instance_id="cube#1", name="cube", world_from_object=np.eye(4), score=3.0, fitness=0.9, rmse_m=0.002,
+            bbox_min_m=np.full(3, -0.03), bbox_max_m=np.full(3, 0.03),
+        )]))  # fmt: skip
+        await console.handle({"cmd": "pick", "instance_id": "cube#1"})
+        assert console.activity[-1]["text"] == "Picked cube#1.", console.activity[-1]
+        await console.handle({"cmd": "place", "target": [0.2, -0.1, 0.4]})
+        assert console.activity[-1]["text"].startswith("Placed cube#1 at (0.200, -0.100, 0.400)")
+        assert asked[0].instance_id == "cube#1" and np.allclose(asked[1].target_in_world, [0.2, -0.1, 0.4])
+        moved = console.detections.detections[0]
+        assert np.allclose(moved.world_from_object, placed_at)
+        assert np.allclose(moved.bbox_min_m, [0.17, -0.13, 0.40]) and np.allclose(moved.bbox_max_m, [0.23, -0.07, 0.46])
+
+        # a failed place says why, in plain words, and leaves the instance where it was
+        await console.handle({"cmd": "place", "target": [0.3, 0.0, 0.4]})
+        assert console.activity[-1]["text"] == "Place failed: No free surface below the target"
+        assert np.allclose(console.detections.detections[0].world_from_object, placed_at)
+
+    asyncio.run(main())
