@@ -142,6 +142,8 @@ def baseline_detect(scene: TwinScene, templates: dict[str, tuple[np.ndarray, np.
     """Open3D FPFH + RANSAC (feature matching) + point-to-plane ICP, instances found one by one."""
     import open3d as o3d
 
+    # Its C++ warnings ("too few correspondences") go to stdout, into --json's output.
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     reg = o3d.pipelines.registration
 
     def prepared(points: np.ndarray, normals: np.ndarray) -> tuple:

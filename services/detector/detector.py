@@ -13,11 +13,17 @@ scene; ``Detector.detect`` then runs, for each template::
                      template's reference point in a grid with bins sized to the template
     pose             per peak, the distinct poses most of its correspondences agree with
                      (Kabsch-refitted), ranked by how much of the model the scene supports
-    refinement       fusion's LM-ICP on the scene points inside the instance's enlarged box
+    refinement       fusion's LM-ICP of the scene points inside the instance's enlarged box onto
+                     the template (scene -> model: the model's unseen sides pair with nothing)
     verification     enough of the model supported, tight fit, no scene points inside the model
+    near-symmetries  each kept instance's poses turned by the template's near-symmetries (a
+                     face flipped, a quarter turn: what a noisy view confuses) are refined and
+                     verified too; the best explanation of the instance's cluster stays
 
 and finally resolves conflicts between instances (of the same or other templates) that claim
-the same scene points: the better-supported one stays.
+the same scene points: the better-supported one stays. Within one scene cluster (one object)
+the explanations are ranked by support x how closely the cluster's points lie on the posed
+model (a soft share, so the better of two near-symmetric twins wins).
 """
 
 from __future__ import annotations
