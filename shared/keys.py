@@ -26,6 +26,7 @@ __all__ = [
     "log",
     "objectdb_change",
     "objectdb_delete",
+    "objectdb_grasps",
     "objectdb_list",
     "objectdb_object",
     "planner_pick",
@@ -122,6 +123,10 @@ def objectdb_list(cell: str) -> str:
 
 def objectdb_delete(cell: str, name: str = "*") -> str:
     return key(cell, "objectdb", "delete", name)
+
+
+def objectdb_grasps(cell: str, name: str = "*") -> str:
+    return key(cell, "objectdb", "grasps", name)
 
 
 # planner

@@ -6,6 +6,7 @@
 | ``objectdb/objects/<name>`` | ObjectTemplate -> ObjectTemplate (as stored) | queryable: put (a new version) |
 | ``objectdb/list`` | (none) -> ObjectList | queryable |
 | ``objectdb/delete/<name>`` | (none) -> ObjectChange | queryable |
+| ``objectdb/grasps/<name>`` | GraspsUpdate -> ObjectTemplate (with them) | queryable: grasps for a version |
 | ``objectdb/change`` | ObjectChange | out, after every committed put or delete |
 
 A put on the bus replaces an existing template (its version goes up); the command line refuses
@@ -22,7 +23,7 @@ from telepick import keys
 from telepick.bus import Bus, Request
 from telepick.errors import InputError
 from telepick.messages import ObjectTemplate
-from telepick.messages.objectdb import ObjectChange, ObjectList
+from telepick.messages.objectdb import GraspsUpdate, ObjectChange, ObjectList
 
 from .config import ObjectDbSettings
 from .store import ObjectStore
@@ -71,10 +72,20 @@ async def run(settings: Settings, bus: Bus, *, store: ObjectStore | None = None)
         bus.publish(change_key, change)
         return change
 
+    async def on_grasps(request: Request) -> ObjectTemplate:
+        name = _name_of(request)
+        update = request.decode(GraspsUpdate)
+        if update.name != name:
+            raise InputError(f"the grasps are for {update.name!r} but were put on {name!r}")
+        stored = await asyncio.to_thread(store.attach_grasps, name, update.version, update.grasps)
+        log.info("stored %d grasps with %s version %d", len(update.grasps.width_m), name, update.version)
+        return stored
+
     tokens = [
         bus.serve(keys.objectdb_object(cell, "*"), on_object),
         bus.serve(keys.objectdb_list(cell), on_list),
         bus.serve(keys.objectdb_delete(cell, "*"), on_delete),
+        bus.serve(keys.objectdb_grasps(cell, "*"), on_grasps),
     ]
     log.info("object library %s: %d templates", store.path, len(store.list()))
     try:

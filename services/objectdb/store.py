@@ -19,7 +19,7 @@ from pathlib import Path
 
 from telepick.codec import decode, encode
 from telepick.errors import InputError
-from telepick.messages import ObjectTemplate
+from telepick.messages import ObjectTemplate, TemplateGrasps
 from telepick.messages.objectdb import ObjectInfo
 
 __all__ = ["DuplicateNameError", "ObjectNotFoundError", "ObjectStore", "SCHEMA_VERSION"]
@@ -92,6 +92,7 @@ class ObjectStore:
             version = 1 if latest is None else int(latest) + 1
             stored = template.model_copy(
                 update={
+                    "grasps": None,  # a new version's geometry needs its own
                     "version": version,
                     "created_nanos": now if created is None else int(created),
                     "updated_nanos": now,
@@ -125,6 +126,26 @@ class ObjectStore:
             which = "" if version is None else f" version {version}"
             raise ObjectNotFoundError(f"no object named {name!r}{which} in {self.path}")
         return decode(bytes(row[0]), ObjectTemplate)
+
+    def attach_grasps(self, name: str, version: int, grasps: TemplateGrasps) -> ObjectTemplate:
+        """Store ``grasps`` with version ``version`` of ``name`` (the version stays).
+
+        ObjectNotFoundError if that version is not stored; InputError if it is no longer the
+        newest (grasps of an outdated geometry are of no use).
+        """
+        with self._write() as db:
+            row = db.execute("SELECT MAX(version) FROM templates WHERE name = ?", (name,)).fetchone()
+            latest = None if row is None or row[0] is None else int(row[0])
+            if latest is None:
+                raise ObjectNotFoundError(f"no object named {name!r} in {self.path}")
+            if latest != version:
+                raise InputError(f"{name!r} is at version {latest} now, not {version}: its grasps are outdated")
+            payload = db.execute("SELECT payload FROM templates WHERE name = ? AND version = ?", (name, version)).fetchone()
+            stored = decode(bytes(payload[0]), ObjectTemplate).model_copy(update={"grasps": grasps})
+            db.execute(
+                "UPDATE templates SET payload = ? WHERE name = ? AND version = ?", (encode(stored), name, version)
+            )
+        return stored
 
     def list(self) -> list[ObjectInfo]:
         """The newest version of every template, by name."""

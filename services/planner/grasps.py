@@ -24,6 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from telepick.messages import TemplateGrasps
+
 __all__ = ["Grasp", "GraspConfig", "GripperGeometry", "antipodal_grasps", "rank_for_pick"]
 
 
@@ -269,3 +271,20 @@ def rank_for_pick(
         out.append((grasp.quality + top_weight * downward, grasp, flipped))
     out.sort(key=lambda item: -item[0])
     return out
+
+
+def grasps_to_message(grasps: list[Grasp]) -> TemplateGrasps:
+    """Grasps as they are stored with a template."""
+    return TemplateGrasps(
+        object_from_tcp=np.array([g.object_from_tcp for g in grasps], dtype=np.float64).reshape(-1, 4, 4),
+        width_m=np.array([g.width_m for g in grasps], dtype=np.float64),
+        quality=np.array([g.quality for g in grasps], dtype=np.float64),
+    )
+
+
+def grasps_from_message(stored: TemplateGrasps) -> list[Grasp]:
+    """The grasps stored with a template."""
+    return [
+        Grasp(np.asarray(pose, dtype=np.float64), float(width), float(quality))
+        for pose, width, quality in zip(stored.object_from_tcp, stored.width_m, stored.quality, strict=True)
+    ]

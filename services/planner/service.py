@@ -10,15 +10,17 @@
 | ``fusion/cloud`` | PointCloud | queried: the cell model the detections were made on |
 | ``objectdb/objects/<name>`` | ObjectTemplate | queried: shape and grasps of the template |
 | ``objectdb/change``, ``objectdb/list`` | ObjectChange, ObjectList | in / queried: grasps precomputed |
+| ``objectdb/grasps/<name>`` | GraspsUpdate | queried: grasps computed here, stored with the template |
 | ``robot/execute``, ``robot/gripper``, ``robot/stop`` | Trajectory, GripperCommand, StopCommand | out |
 
 Each request is planned in full before the arm moves (in a worker thread, so the loop keeps
 serving); steps then run one by one, each reported as it starts and ends. Any failure (no plan,
 a refused or stopped trajectory, a grasp that closed on nothing) stops the arm (``robot/stop``)
 and ends the request with ``failed`` and the reason. Grasps are computed once per template
-version and kept, ahead of any pick: for the whole library at start and for every template
-objectdb announces on ``objectdb/change`` (a pick of a template still being prepared waits for
-that computation rather than starting another). The cell model is taken from fusion when the detections change; objects the
+version and stored with it in objectdb (a restarted planner reads them back), ahead of any
+pick: for the whole library at start and for every template objectdb announces on
+``objectdb/change`` (a pick of a template still being prepared waits for that computation
+rather than starting another). The cell model is taken from fusion when the detections change; objects the
 planner moved are tracked in it until then.
 """
 
@@ -35,7 +37,14 @@ import numpy as np
 from telepick import keys
 from telepick.bus import Bus, Request
 from telepick.errors import InputError, TelepickError
-from telepick.messages import Detections, JointState, ObjectTemplate, PointCloud, Trajectory
+from telepick.messages import (
+    Detections,
+    GraspsUpdate,
+    JointState,
+    ObjectTemplate,
+    PointCloud,
+    Trajectory,
+)
 from telepick.messages.planner import PickRequest, PlaceRequest, PlanProgress
 from telepick.messages.robot_sim import (
     ExecuteProgress,
@@ -49,7 +58,7 @@ from telepick.robot.kinematics import JOINT_NAMES, RobotModel, ur5e_limits
 
 from .collision import CellModel, StaticBox, default_boxes
 from .config import PlannerSettings
-from .grasps import Grasp, antipodal_grasps
+from .grasps import Grasp, antipodal_grasps, grasps_from_message, grasps_to_message
 from .sequence import HeldObject, SequenceError, Sequencer, SequenceSettings, Step
 
 __all__ = ["PlannerNode", "Settings", "run", "sequence_settings"]
@@ -200,12 +209,32 @@ class PlannerNode:
             raise
 
     async def _compute_grasps(self, template: ObjectTemplate) -> tuple[list[Grasp], np.ndarray]:
+        """The grasps stored with the template, else computed now and stored with it."""
         started = time.perf_counter()
         points, normals, hull = template_shape(template)
-        grasps, hull = await asyncio.to_thread(lambda: (antipodal_grasps(points, normals), hull_vertices(hull)))
+        if template.grasps is not None:
+            grasps, hull = grasps_from_message(template.grasps), await asyncio.to_thread(hull_vertices, hull)
+            source = "stored with the template"
+        else:
+            grasps, hull = await asyncio.to_thread(lambda: (antipodal_grasps(points, normals), hull_vertices(hull)))
+            await self._store_grasps(template, grasps)
+            source = "computed"
         self.grasps[(template.name, template.version)] = grasps
-        log.info("%d grasps for %s v%d in %.2f s", len(grasps), template.name, template.version, time.perf_counter() - started)
+        log.info(
+            "%d grasps for %s v%d (%s) in %.2f s",
+            len(grasps), template.name, template.version, source, time.perf_counter() - started,
+        )  # fmt: skip
         return grasps, hull
+
+    async def _store_grasps(self, template: ObjectTemplate, grasps: list[Grasp]) -> None:
+        """Put the grasps into objectdb with the template (a failure only costs a recomputation later)."""
+        update = GraspsUpdate(
+            stamp_nanos=time.time_ns(), name=template.name, version=template.version, grasps=grasps_to_message(grasps)
+        )
+        try:
+            await self._first(keys.objectdb_grasps(self.cell_key, template.name), ObjectTemplate, payload=update)
+        except TelepickError as error:
+            log.warning("could not store the grasps of %s v%d: %s", template.name, template.version, error)
 
     async def prepare_by_name(self, name: str, version: int | None = None) -> None:
         """Fetch a template from objectdb and prepare it (background: failures are logged only)."""

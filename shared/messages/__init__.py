@@ -2,8 +2,8 @@
 
 from .base import Message, NDArray, Pose, Struct, array_field, array_from_wire, array_to_wire
 from .detector import DetectRequest
-from .objectdb import ObjectChange, ObjectInfo, ObjectList
-from .perception import Detection, Detections, FrameStats, ObjectTemplate
+from .objectdb import GraspsUpdate, ObjectChange, ObjectInfo, ObjectList
+from .perception import Detection, Detections, FrameStats, ObjectTemplate, TemplateGrasps
 from .planner import PickRequest, PlaceRequest, PlanProgress
 from .robot import JointState, RobotMode, SafetyStatus, Trajectory
 from .robot_sim import (
@@ -35,6 +35,7 @@ __all__ = [
     "Mesh",
     "Message",
     "NDArray",
+    "GraspsUpdate",
     "ObjectChange",
     "ObjectInfo",
     "ObjectList",
@@ -49,6 +50,7 @@ __all__ = [
     "SafetyStatus",
     "ServiceState",
     "StopCommand",
+    "TemplateGrasps",
     "Struct",
     "Trajectory",
     "World",

@@ -7,8 +7,9 @@ from typing import Literal
 from pydantic import Field
 
 from .base import Message, Struct
+from .perception import TemplateGrasps
 
-__all__ = ["ObjectChange", "ObjectInfo", "ObjectList"]
+__all__ = ["GraspsUpdate", "ObjectChange", "ObjectInfo", "ObjectList"]
 
 
 class ObjectInfo(Struct):
@@ -41,3 +42,17 @@ class ObjectChange(Message):
     name: str
     change: Literal["put", "delete"]
     version: int = Field(default=0, ge=0, description="The stored version; 0 for a delete")
+
+
+class GraspsUpdate(Message):
+    """Grasps for one stored version of a template (``objectdb/grasps/<name>``, from the planner).
+
+    Grasps are derived from the template's geometry, so storing them keeps the version; a
+    version other than the stored one is refused (the template changed meanwhile).
+    """
+
+    schema_name = "objectdb.GraspsUpdate/1"
+
+    name: str
+    version: int = Field(ge=1)
+    grasps: TemplateGrasps

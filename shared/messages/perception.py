@@ -9,10 +9,28 @@ from pydantic import Field, model_validator
 
 from .base import Message, Pose, Struct, array_field
 
-__all__ = ["Detection", "Detections", "FrameStats", "ObjectTemplate"]
+__all__ = ["Detection", "Detections", "FrameStats", "ObjectTemplate", "TemplateGrasps"]
 
 Points = array_field(np.float32, (None, 3))
 Vector3 = array_field(np.float64, (3,))
+
+
+class TemplateGrasps(Struct):
+    """Gripper grasps of a template, in its frame: computed once per version, stored with it.
+
+    ``object_from_tcp[i]`` is the TCP pose of grasp ``i`` (x the closing axis, z the approach),
+    ``width_m[i]`` the opening it closes to and ``quality[i]`` its antipodal quality (0..1).
+    """
+
+    object_from_tcp: array_field(np.float64, (None, 4, 4))  # type: ignore[valid-type]
+    width_m: array_field(np.float64, (None,))  # type: ignore[valid-type]
+    quality: array_field(np.float64, (None,))  # type: ignore[valid-type]
+
+    @model_validator(mode="after")
+    def _same_length(self) -> Self:
+        if not len(self.object_from_tcp) == len(self.width_m) == len(self.quality):
+            raise ValueError("object_from_tcp, width_m and quality need one row per grasp")
+        return self
 
 
 class ObjectTemplate(Message):
@@ -29,6 +47,7 @@ class ObjectTemplate(Message):
     colours: array_field(np.uint8, (None, 3)) | None = None  # type: ignore[valid-type]
     mesh_vertices: Points | None = None  # type: ignore[valid-type]
     mesh_triangles: array_field(np.int32, (None, 3)) | None = None  # type: ignore[valid-type]
+    grasps: TemplateGrasps | None = Field(default=None, description="For this version; dropped by a new one")
     version: int = Field(default=1, ge=1)
     created_nanos: int = Field(default=0, ge=0)
     updated_nanos: int = Field(default=0, ge=0)

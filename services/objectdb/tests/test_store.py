@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from telepick.messages import ObjectTemplate
+from telepick.errors import InputError
+from telepick.messages import ObjectTemplate, TemplateGrasps
 from telepick.objectdb.store import DuplicateNameError, ObjectNotFoundError, ObjectStore
 
 
@@ -140,3 +141,29 @@ def test_concurrent_puts_from_processes_and_a_killed_writer_lose_nothing_committ
         assert {f"{prefix}{i}" for i in done} <= names  # every acknowledged put survived
         for name in (f"{prefix}{i}" for i in done[-2:]):
             assert len(store.get(name).points) == 20000
+
+
+def test_grasps_are_kept_with_their_version_and_dropped_by_a_new_one(tmp_path: Path) -> None:
+    store = ObjectStore(tmp_path / "lib.sqlite")
+    store.put(template("plug"))
+    poses = np.repeat(np.eye(4)[None], 3, axis=0)
+    poses[:, 2, 3] = [0.01, 0.02, 0.03]
+    grasps = TemplateGrasps(object_from_tcp=poses, width_m=np.array([0.02, 0.03, 0.04]), quality=np.array([0.9, 0.5, 0.1]))
+    with_grasps = store.attach_grasps("plug", 1, grasps)
+    assert with_grasps.version == 1
+    reopened = ObjectStore(tmp_path / "lib.sqlite").get("plug")
+    assert reopened.version == 1 and np.array_equal(reopened.grasps.object_from_tcp, poses)
+    assert np.array_equal(reopened.grasps.quality, [0.9, 0.5, 0.1]) and store.list()[0].version == 1
+    with pytest.raises(ObjectNotFoundError):
+        store.attach_grasps("socket", 1, grasps)
+    # a new version's geometry needs its own grasps: the old ones are not carried over ...
+    assert store.put(reopened, replace=True).grasps is None and store.get("plug").grasps is None
+    assert store.get("plug", version=1).grasps is not None
+    # ... and grasps computed for the old version are refused
+    with pytest.raises(InputError, match="version 2 now"):
+        store.attach_grasps("plug", 1, grasps)
+
+
+def test_grasps_must_have_one_row_each() -> None:
+    with pytest.raises(ValueError, match="one row per grasp"):
+        TemplateGrasps(object_from_tcp=np.zeros((2, 4, 4)), width_m=np.zeros(3), quality=np.zeros(2))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import time
 from collections.abc import AsyncIterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,7 +22,10 @@ from telepick.messages.robot_sim import (
     GripperState,
     StopCommand,
 )
+from telepick.objectdb import service as objectdb_service
+from telepick.objectdb.config import ObjectDbSettings
 from telepick.objectdb.files import sample_surface
+from telepick.objectdb.store import ObjectStore
 from telepick.planner import service as planner_service
 from telepick.planner.config import PlannerSettings
 from telepick.planner.demo import _truth_detections
@@ -104,7 +108,7 @@ async def _collect(bus: InMemoryBus, key: str, payload, timeout_s: float = 60.0)
     return [reply async for reply in bus.query(key, PlanProgress, payload=payload, timeout_s=timeout_s)]
 
 
-async def _scenario() -> dict:
+async def _scenario(database: Path) -> dict:
     bus = InMemoryBus()
     cell = bus.cell
     model = RobotModel()
@@ -129,13 +133,13 @@ async def _scenario() -> dict:
     async def on_cloud(request: Request) -> PointCloud:
         return PointCloud(stamp_nanos=0, frame_id="world", points=points.astype(np.float32))
 
-    async def on_object(request: Request) -> ObjectTemplate:
-        return templates[request.key.rsplit("/", 1)[-1]]
-
+    store = ObjectStore(database)
+    for template in templates.values():
+        store.put(template)
     handles = [
         bus.serve(keys.detector_detections(cell), on_detections),
         bus.serve(keys.fusion_cloud(cell), on_cloud),
-        bus.serve(keys.objectdb_object(cell, "*"), on_object),
+        asyncio.create_task(objectdb_service.run(ObjectDbSettings(database_path=database), bus, store=store)),
         *robot.start(),
     ]
     planner = asyncio.create_task(planner_service.run(PlannerSettings(), bus))
@@ -145,7 +149,7 @@ async def _scenario() -> dict:
         bus.publish(keys.objectdb_change(cell), ObjectChange(stamp_nanos=0, name=template.name, change="put", version=1))
     target = world.objects[-1]
     target_id = next(d.instance_id for d in detections.detections if np.allclose(d.world_from_object, target.world_from_body))
-    out: dict = {"robot": robot}
+    out: dict = {"robot": robot, "store": store, "picked_template": _template(target).name}
     try:
         out["far"] = await _collect(bus, keys.planner_pick(cell), PickRequest(stamp_nanos=0, instance_id="far#1"))
         out["executed_before_pick"] = len(robot.trajectories)
@@ -166,8 +170,8 @@ async def _scenario() -> dict:
 
 
 @pytest.fixture(scope="module")
-def scenario() -> dict:
-    return asyncio.run(_scenario())
+def scenario(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    return asyncio.run(_scenario(tmp_path_factory.mktemp("objectdb") / "objects.sqlite"))
 
 
 def test_an_unreachable_instance_is_refused_with_the_reason_and_nothing_moves(scenario: dict) -> None:
@@ -200,3 +204,22 @@ def test_a_place_out_of_reach_is_refused_and_a_free_one_is_done(scenario: dict) 
     assert [r.step for r in replies if r.state == "step_done"] == ["transport", "place", "open", "retreat"]
     resting = np.asarray(replies[-1].world_from_object)
     assert np.linalg.norm(resting[:2, 3] - [-0.25, 0.2]) < 1e-6
+
+
+def test_grasps_are_stored_with_the_template_and_read_back(scenario: dict, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The planner stored the picked template's grasps in objectdb (same version); a planner
+    that finds them there uses them instead of computing them again."""
+    store: ObjectStore = scenario["store"]
+    stored = store.get(scenario["picked_template"])
+    assert stored.version == 1 and stored.grasps is not None and len(stored.grasps.width_m) > 0
+    assert np.all((stored.grasps.width_m >= 0) & (stored.grasps.width_m <= 0.085))
+
+    def no_computing(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        raise AssertionError("grasps stored with the template were computed again")
+
+    monkeypatch.setattr(planner_service, "antipodal_grasps", no_computing)
+    node = planner_service.PlannerNode(PlannerSettings(), InMemoryBus())
+    grasps, hull = asyncio.run(node.prepare(stored))
+    assert len(grasps) == len(stored.grasps.width_m) and len(hull) > 0
+    assert np.allclose(grasps[0].object_from_tcp, stored.grasps.object_from_tcp[0])
+    assert grasps[-1].width_m == stored.grasps.width_m[-1] and grasps[-1].quality == stored.grasps.quality[-1]
