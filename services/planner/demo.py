@@ -22,8 +22,8 @@ instead (no router, no ports: for tests; the robot's control loop then shares th
    table (chosen on the cell model), and check in ``sim/world`` where it really lies.
 
 The report (``--report``): per object ``name``, ``detect_error_mm``/``deg`` (detected vs true
-pose; null when not detected), ``picked``, ``placed_error_mm`` (where it lies vs where it was
-meant to lie), ``robot_time_s``, ``compute_time_s``, ``handling_time_s`` (pick request to the
+pose; null when not detected), ``picked``, ``placed_error_mm`` (where its centre lies vs where
+the planner set it down), ``robot_time_s``, ``compute_time_s``, ``handling_time_s`` (pick request to the
 object released at its target), plus totals.
 """
 
@@ -494,7 +494,7 @@ async def _demo(
 
 async def _workflow(bus: Bus, services: _Services, seed: int, say: Callable[[str], None], truth: bool) -> dict:
     from telepick.objectdb.files import template_from_file
-    from telepick.robot.assets import asset_path
+    from telepick.robot.assets import asset_path, read_mesh
     from telepick.robot.cli import run_scan
 
     report: dict[str, Any] = {"seed": seed, "detections": "truth" if truth else "detector", "objects": []}
@@ -583,10 +583,14 @@ async def _workflow(bus: Bus, services: _Services, seed: int, say: Callable[[str
         await asyncio.sleep(0.3)
         now = await bus.subscribe(keys.sim_world(bus.cell), World).next(timeout_s=5.0)
         lying = next(b for b in now.bodies if b.name == body.name)
-        expected = np.asarray(place.world_from_object)
-        error_mm = float(np.linalg.norm(np.asarray(lying.world_from_body)[:3, 3] - expected[:3, 3]) * 1000)
+        # Where the object's centre lies vs where the planner meant to set it (both the centre of
+        # the part's bounding box: a near-symmetric part detected turned about is still well placed).
+        vertices, _ = read_mesh(asset_path(body.mesh))
+        centre = np.append((vertices.min(axis=0) + vertices.max(axis=0)) / 2, 1.0)
+        offset_m = (np.asarray(lying.world_from_body) @ centre)[:3] - (np.asarray(place.world_from_object) @ centre)[:3]
+        error_mm = float(np.linalg.norm(offset_m) * 1000)
         entry["placed_error_mm"] = round(error_mm, 2)
-        entry["placed_offset_mm"] = [round(float(v), 1) for v in (np.asarray(lying.world_from_body)[:3, 3] - expected[:3, 3]) * 1000]
+        entry["placed_offset_mm"] = [round(float(v), 1) for v in offset_m * 1000]
         entry["target_in_world"] = [round(float(v), 4) for v in target]
         occupied = np.vstack([occupied, xy[None]])
         say(f"{body.name}: placed {error_mm:.1f} mm from its target; handled in {entry['handling_time_s']:.1f} s "

@@ -387,7 +387,7 @@ class Sequencer:
 
     # -- place -----------------------------------------------------------------------------
     def plan_place(self, q_now: np.ndarray, held: HeldObject, target_in_world: np.ndarray) -> PlacePlan:
-        """Plan transport, descent, open and retreat to set ``held`` down at ``target_in_world``."""
+        """Plan transport, descent, open and retreat to set ``held`` down centred on ``target_in_world``."""
         started = time.perf_counter()
         s = self.settings
         q_now = np.asarray(q_now, dtype=float)
@@ -395,7 +395,10 @@ class Sequencer:
         checker = self.checker
         vertices = held.vertices_in_object
         rotation = held.world_from_object_at_pick[:3, :3]
-        footprint_radius = float(np.linalg.norm((vertices @ rotation.T)[:, :2], axis=1).max())
+        # The object's centre (of its bounding box) goes over the target, not its model's origin,
+        # which a mesh may put anywhere.
+        centre = (vertices.min(axis=0) + vertices.max(axis=0)) / 2
+        footprint_radius = float(np.linalg.norm(((vertices - centre) @ rotation.T)[:, :2], axis=1).max())
         surface = self.cell.surface_height(target[:2], footprint_radius + 0.005)
         if surface > self.cell.table_height_m + 0.015:
             raise SequenceError(
@@ -408,7 +411,8 @@ class Sequencer:
             lowest = float((vertices @ turned.T)[:, 2].min())
             world_from_object = np.eye(4)
             world_from_object[:3, :3] = turned
-            world_from_object[:3, 3] = [target[0], target[1], surface - lowest + s.place_drop_m]
+            offset = turned @ centre
+            world_from_object[:3, 3] = [target[0] - offset[0], target[1] - offset[1], surface - lowest + s.place_drop_m]
             world_from_tcp = world_from_object @ np.linalg.inv(held.tcp_from_object)
             above = _translated(world_from_tcp, np.array([0.0, 0.0, s.lift_distance_m]))
             checker.set_gripper_width(held.width_m)

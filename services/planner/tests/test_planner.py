@@ -165,7 +165,9 @@ def test_one_pick_and_place_in_the_twin(model: RobotModel, start: np.ndarray) ->
     run(place.steps)
     assert world.holding is None
     lying = world.body(body.name).world_from_body
-    assert np.linalg.norm(lying[:2, 3] - target[:2]) < 0.01
+    hull = np.asarray(body.hull_vertices)
+    centre = lying[:3, :3] @ ((hull.min(axis=0) + hull.max(axis=0)) / 2) + lying[:3, 3]
+    assert np.linalg.norm(centre[:2] - target[:2]) < 0.005  # the object's centre stands on the target
     expected = place.world_from_object[2, 3] - sequencer.settings.place_drop_m
     assert abs(lying[2, 3] - expected) < 0.005
 
