@@ -1,7 +1,9 @@
 """``telepick bench detection``: ours vs Open3D FPFH + RANSAC + ICP on the same twin scenes.
 
 Scenes come from :mod:`telepick.detector.scenes` (single views and fused scans, seeds 0..N-1,
-3-8 objects, camera elevation varied for occlusion). A detection is correct when its MSSD (the
+3-8 objects, camera elevation varied; and cluttered single views, 4-7 objects packed together and
+seen from 25-35 deg, for 0-60% occlusion). Recall and precision are also given per occlusion
+bucket (<10%, 10-30%, 30-50%, >50%). A detection is correct when its MSSD (the
 largest distance any model vertex moves between the estimated and the true pose, least over the
 model's symmetries, found by self-registration: :func:`symmetries`) is below 0.1 x the
 object's diameter. Printed: recall, precision, mean translation/rotation error of the correct
@@ -119,6 +121,7 @@ def score(scene: TwinScene, detections: list[tuple[str, np.ndarray]], meshes: di
     """Greedy one-to-one matching of detections to truth by (symmetry-aware) MSSD < 0.1 diameter."""
     syms = syms or {}
     used: set[int] = set()
+    attributed: list[tuple[int, bool]] = []
     correct, errors = 0, []
     for name, pose in detections:
         vertices = meshes[name]
@@ -134,7 +137,39 @@ def score(scene: TwinScene, detections: list[tuple[str, np.ndarray]], meshes: di
             correct += 1
             truth = _closest_symmetric(pose, scene.objects[best_i].world_from_object, vertices, syms.get(name))
             errors.append(_errors(pose, truth))
-    return {"truth": len(scene.objects), "detections": len(detections), "correct": correct, "errors": errors}
+            attributed.append((best_i, True))
+        elif scene.objects:  # a false detection counts against the object nearest it
+            near = min(range(len(scene.objects)), key=lambda i: float(
+                np.linalg.norm(scene.objects[i].world_from_object[:3, 3] - pose[:3, 3])))
+            attributed.append((near, False))
+    occlusion = [float(o.occlusion) for o in scene.objects]
+    return {"truth": len(scene.objects), "detections": len(detections), "correct": correct, "errors": errors,
+            "found": [i in used for i in range(len(scene.objects))], "occlusion": occlusion,
+            "attributed": attributed}
+
+
+OCCLUSION_BUCKETS = ((0.0, 0.1), (0.1, 0.3), (0.3, 0.5), (0.5, 1.01))
+
+
+def occlusion_table(results: list[dict]) -> dict[str, dict]:
+    """Recall and precision per occlusion bucket of scored scenes (a detection is counted in the
+    bucket of the object it matched, a false one in that of the object nearest it)."""
+    out = {}
+    for low, high in OCCLUSION_BUCKETS:
+        truth = found = detections = correct = 0
+        for r in results:
+            inside = [low <= o < high for o in r["occlusion"]]
+            truth += sum(inside)
+            found += sum(f for f, i in zip(r["found"], inside, strict=True) if i)
+            for index, ok in r["attributed"]:
+                if inside[index]:
+                    detections += 1
+                    correct += ok
+        out[f"{int(low * 100)}-{min(int(high * 100), 100)}%"] = {
+            "objects": truth, "recall": found / truth if truth else None,
+            "detections": detections, "precision": correct / detections if detections else None,
+        }
+    return out
 
 
 def baseline_detect(scene: TwinScene, templates: dict[str, tuple[np.ndarray, np.ndarray]], *, voxel_m: float = 0.004,
@@ -212,11 +247,16 @@ def run_bench(*, as_json: bool = False, scenes: int = 4, instances: int = 1, bas
     detector = Detector()
     all_templates = _templates(sorted(catalogue))
     prepared_all = {n: detector.prepare_template(n, p, normals=q) for n, (p, q) in all_templates.items()}
-    for kind in ("view", "fused"):
+    scored: dict[str, list[dict]] = {}
+    for kind in ("view", "fused", "cluttered"):
         for seed in range(scenes):
-            objects = 3 + seed % 6
-            elevation = 35.0 + 10.0 * (seed % 4)
-            scene = make_scene(seed=seed, objects=objects, kind=kind, elevation_deg=elevation)
+            if kind == "cluttered":  # packed, seen from low: 0-60% occlusion (scenes.py)
+                scene = make_scene(seed=seed, objects=4 + seed % 4, kind="view",
+                                   elevation_deg=25.0 + 5.0 * (seed % 3), clutter=True)
+            else:
+                objects = 3 + seed % 6
+                elevation = 35.0 + 10.0 * (seed % 4)
+                scene = make_scene(seed=seed, objects=objects, kind=kind, elevation_deg=elevation)
             names = sorted({o.name for o in scene.objects})
             start = time.perf_counter()
             prepared = detector.prepare_scene(scene.points, colours=scene.colours, normals=scene.normals)
@@ -224,11 +264,14 @@ def run_bench(*, as_json: bool = False, scenes: int = 4, instances: int = 1, bas
             ours_s = time.perf_counter() - start
             result = score(scene, [(f.name, f.scene_from_model) for f in found], meshes, syms)
             _add(rows, f"ours/{kind}", result, ours_s, len(scene.points))
+            scored.setdefault("ours", []).append(result)
             if baseline:
                 start = time.perf_counter()
                 base = baseline_detect(scene, {n: all_templates[n] for n in names})
-                _add(rows, f"fpfh_ransac_icp/{kind}", score(scene, base, meshes, syms), time.perf_counter() - start, len(scene.points))
-            if seed == 0:
+                result = score(scene, base, meshes, syms)
+                _add(rows, f"fpfh_ransac_icp/{kind}", result, time.perf_counter() - start, len(scene.points))
+                scored.setdefault("fpfh_ransac_icp", []).append(result)
+            if seed == 0 and kind != "cluttered":
                 down = downsample(scene.points, detector.config.voxel_m)
                 name = names[0]
                 t = downsample(all_templates[name][0], detector.config.voxel_m)
@@ -243,7 +286,8 @@ def run_bench(*, as_json: bool = False, scenes: int = 4, instances: int = 1, bas
                     "scene_iss": len(iss_keypoints(down.points, salient_radius_m=0.012, non_max_radius_m=0.008)),
                 })  # fmt: skip
     summary = {key: _summary(value) for key, value in rows.items()}
-    out: dict = {"methods": summary, "table1": table1}
+    out: dict = {"methods": summary, "table1": table1,
+                 "occlusion": {method: occlusion_table(results) for method, results in scored.items()}}
     if instances > 1:
         scene = make_scene(seed=0, objects=5, kind="view")
         names = sorted(catalogue) + sorted(catalogue)[:2]  # a 10-template request
@@ -266,6 +310,12 @@ def run_bench(*, as_json: bool = False, scenes: int = 4, instances: int = 1, bas
     for r in table1:
         print(f"  {r['scene']:<6} {r['model']:<14} | {r['model_points']:>6} {r['scene_points']:>7} | "
               f"{r['model_harris3d']:>6} {r['scene_harris3d']:>6} | {r['model_iss']:>6} {r['scene_iss']:>6}")
+    print("Occlusion (every scene): method bucket | objects recall | detections precision")
+    for method, table in out["occlusion"].items():
+        for bucket, r in table.items():
+            recall = "-" if r["recall"] is None else f"{r['recall']:.3f}"
+            precision = "-" if r["precision"] is None else f"{r['precision']:.3f}"
+            print(f"  {method:<16} {bucket:>8} | {r['objects']:>4} {recall:>6} | {r['detections']:>4} {precision:>6}")
     if "scale_out" in out:
         print(f"scale-out: {out['scale_out']}")
     return 0

@@ -68,7 +68,7 @@ def add_benchmarks(subparsers: argparse._SubParsersAction) -> None:
     """``telepick bench detection``."""
     p = subparsers.add_parser("detection", help="ours vs Open3D FPFH+RANSAC+ICP on twin scenes; Table 1 keypoints")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--scenes", type=int, default=4, help="scenes per kind (single view, fused scan)")
+    p.add_argument("--scenes", type=int, default=4, help="scenes per kind (single view, fused scan, cluttered view)")
     p.add_argument("--instances", type=int, default=1, help="detector processes sharing the templates")
     p.add_argument("--no-baseline", action="store_true", help="skip the Open3D baseline")
     p.set_defaults(func=_cmd_bench)

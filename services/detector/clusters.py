@@ -161,7 +161,7 @@ def _kabsch_batched(p: np.ndarray, q: np.ndarray, w: np.ndarray) -> tuple[np.nda
     total = np.maximum(w.sum(axis=1, keepdims=True), 1e-12)
     mp = np.einsum("hn,hni->hi", w, p) / total
     mq = np.einsum("hn,hni->hi", w, q) / total
-    cov = np.einsum("hn,hni,hnj->hij", w, p - mp[:, None], q - mq[:, None])
+    cov = np.matmul((w[..., None] * (p - mp[:, None])).transpose(0, 2, 1), q - mq[:, None])
     u, _, vt = np.linalg.svd(cov)
     d = np.sign(np.linalg.det(np.einsum("hji,hkj->hik", vt, u)))
     fix = np.ones((len(p), 3))
@@ -190,7 +190,10 @@ def batched_icp(
     share = np.zeros(len(poses))
     for threshold, count in zip(thresholds, keep, strict=True):
         r, t = poses[:, :3, :3], poses[:, :3, 3]
-        local = np.einsum("hji,hnj->hni", r, cluster[None] - t[:, None])  # R^T (c - t)
+        # R^T (c - t) for every hypothesis at once: c @ R_h - t_h @ R_h (one matrix product).
+        stacked = r.transpose(1, 0, 2).reshape(3, -1)  # [i, 3h + j] = R_h[i, j]
+        local = (cluster @ stacked).reshape(len(cluster), len(poses), 3).transpose(1, 0, 2)
+        local = local - np.einsum("hi,hij->hj", t, r)[:, None]
         d, idx = tree.query(local.reshape(-1, 3), distance_upper_bound=threshold, workers=1)
         d, idx = d.reshape(len(poses), -1), idx.reshape(len(poses), -1)
         w = np.isfinite(d).astype(float)

@@ -28,6 +28,10 @@ class DetectionConfig(_Section):
     """
 
     voxel_m: float = Field(default=0.004, gt=0, description="Working resolution of scene and templates")
+    blas_threads: int = Field(
+        default=1, ge=0,
+        description="BLAS threads while detecting (0: as they are): its products are small, threads only wait",
+    )
     normal_radius_m: float = Field(default=0.012, gt=0)
     normal_knn: int = Field(default=16, ge=3)
     workspace_min_m: list[float] | None = Field(
@@ -38,6 +42,7 @@ class DetectionConfig(_Section):
     remove_plane: bool = Field(default=True, description="Drop the scene's largest plane (the table) first")
     plane_distance_m: float = Field(default=0.005, gt=0, description="Plane inlier distance")
     min_plane_fraction: float = Field(default=0.2, ge=0, le=1, description="Smaller planes are kept")
+    plane_sample: int = Field(default=8000, ge=0, description="Plane candidates scored on this many points (0: all)")
     max_planes: int = Field(default=3, ge=1, description="Support planes removed (later ones parallel to the first)")
     later_plane_fraction: float = Field(default=0.02, ge=0, le=1, description="Of the scene, for planes after the first")
     # Keypoints.
@@ -75,6 +80,9 @@ class DetectionConfig(_Section):
     pose_inlier_factor: float = Field(default=0.1, gt=0, description="Correspondence agreement, x diameter")
     poses_per_cluster: int = Field(default=4, ge=1, description="Distinct consensus poses kept per peak")
     refine_per_cluster: int = Field(default=2, ge=1, description="Best-supported poses refined per peak")
+    hough_refine_per_object: int = Field(
+        default=2, ge=1, description="Coarse poses refined per scene cluster holding one object (best supported first)"
+    )
     min_coarse_fitness: float = Field(default=0.08, ge=0, le=1, description="Unrefined support needed to refine")
     coarse_ratio: float = Field(default=0.6, ge=0, le=1, description="Refined only within this of the best support")
     # Refinement.
@@ -128,6 +136,9 @@ class DetectionConfig(_Section):
     cluster_refine_points: int = Field(default=3000, ge=20, description="Cluster points the refinement uses")
     cluster_min_share: float = Field(
         default=0.4, ge=0, le=1, description="Least share of the cluster a coarse pose explains to be refined"
+    )
+    cluster_share_gap: float = Field(
+        default=0.1, ge=0, le=1, description="Refined only within this of the best coarse pose's cluster share"
     )
     cluster_refine_iterations: int = Field(default=20, ge=1, description="Iterations per stage")
 

@@ -28,7 +28,10 @@ model (a soft share, so the better of two near-symmetric twins wins).
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -44,6 +47,7 @@ from .descriptors import azimuth_invariant, rgb_to_lab, shape_part, shot_descrip
 from .grouping import consensus_poses, grid_peaks, match_knn, normal_pose_votes
 from .keypoints import harris3d
 from .surface import downsample, surface_normals
+from .threads import blas_threads
 
 __all__ = ["Detector", "Found", "PreparedScene", "PreparedTemplate", "grid_subsample"]
 
@@ -119,6 +123,17 @@ class Found:
     explained: float = 0.0  # mean over that cluster's points of 1 - distance / explained_m (>= 0)
 
 
+def _blas(method: Callable[..., Any]) -> Callable[..., Any]:
+    """Run a public step with the configured BLAS thread count (see :mod:`.threads`)."""
+
+    @functools.wraps(method)
+    def wrapped(self: Detector, *args: Any, **kwargs: Any) -> Any:
+        with blas_threads(self.config.blas_threads):
+            return method(self, *args, **kwargs)
+
+    return wrapped
+
+
 class Detector:
     """The detection pipeline with one set of parameters."""
 
@@ -135,6 +150,7 @@ class Detector:
         )
 
     # Public interface -----------------------------------------------------------------------
+    @_blas
     def prepare_template(
         self,
         name: str,
@@ -188,6 +204,7 @@ class Detector:
             frame_radius, tree, np.sort(sparse), rests, fine, alternatives=alternatives,
         )  # fmt: skip
 
+    @_blas
     def prepare_scene(
         self,
         points: np.ndarray,
@@ -214,7 +231,7 @@ class Detector:
             # Then parallel planes (a mat, a tray, a shelf) that hold a good part of it too.
             total = len(cloud)
             for _ in range(c.max_planes):
-                found = fit_plane_ransac(cloud.points, distance_m=c.plane_distance_m)
+                found = _fit_plane(cloud.points, c.plane_distance_m, c.plane_sample)
                 if found is None or len(cloud) < 3:
                     break
                 plane, inliers = found
@@ -270,10 +287,12 @@ class Detector:
             labels=labels, plane=plane,
         )  # fmt: skip
 
+    @_blas
     def detect(self, scene: PreparedScene, templates: list[PreparedTemplate]) -> list[Found]:
         """Every verified instance of the templates in the scene, best first."""
         return self.resolve(self.candidates(scene, templates))
 
+    @_blas
     def candidates(self, scene: PreparedScene, templates: list[PreparedTemplate]) -> list[Found]:
         """Each template's verified instances, in template order, before conflicts between
         templates are resolved (a scale-out share: ``resolve`` of the shares' concatenation in
@@ -283,10 +302,12 @@ class Detector:
             out.extend(self.detect_template(scene, template))
         return out
 
+    @_blas
     def verify_pose(self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray) -> Found | None:
         """The instance a refined pose makes (what :meth:`detect_template` reports for it)."""
         return self._verify(scene, template, np.asarray(pose, dtype=np.float64))
 
+    @_blas
     def detect_template(self, scene: PreparedScene, template: PreparedTemplate) -> list[Found]:
         """Verified instances of one template (before conflicts with other templates)."""
         c = self.config
@@ -337,9 +358,9 @@ class Detector:
         )  # fmt: skip
         inlier = c.pose_inlier_factor * template.diameter_m
         rng = np.random.default_rng(0)
-        found: list[Found] = []
-        best_coarse = 0.0
-        for members in peaks:
+        # Coarse poses of every peak first: (peak, support, pose, the one-object cluster it lies on).
+        coarse: list[tuple[int, float, np.ndarray, int]] = []
+        for peak, members in enumerate(peaks):
             corr = np.unique(owners[members])
             if len(members) > c.max_hypotheses:
                 members = rng.choice(members, c.max_hypotheses, replace=False)
@@ -351,21 +372,40 @@ class Detector:
             )
             # Ranked by how much of the model the scene supports (cheap, on a few hundred points).
             ranked = sorted(
-                ((self._coarse_fitness(scene, template, pose), pose) for pose, _ in candidates),
+                (self._coarse_fitness(scene, template, pose, label=True) + (pose,) for pose, _ in candidates),
                 key=lambda x: -x[0],
             )
-            best: Found | None = None
-            for fitness, pose in ranked[: c.refine_per_cluster]:
-                # Refining is the dear part: only poses about as well supported as the best yet.
-                if fitness < max(c.min_coarse_fitness, c.coarse_ratio * best_coarse):
-                    continue
-                best_coarse = max(best_coarse, fitness)
-                refined = self._refine(scene, template, pose)
-                instance = self._verify(scene, template, refined)
-                if instance is not None and (best is None or _choice(instance) > _choice(best)):
-                    best = instance
-            if best is not None:
-                found.append(best)
+            coarse += [(peak, fitness, pose, label) for fitness, label, pose in ranked[: c.refine_per_cluster]]
+        # On a cluster that holds one object, only its best-supported coarse poses are refined
+        # (the cluster generator and the near-symmetries cover the rest of that object).
+        allowed: set[int] = set()
+        by_label: dict[int, int] = {}
+        for i in sorted(range(len(coarse)), key=lambda i: -coarse[i][1]):
+            label = coarse[i][3]
+            if label < 0 or by_label.get(label, 0) < c.hough_refine_per_object:
+                allowed.add(i)
+                if label >= 0:
+                    by_label[label] = by_label.get(label, 0) + 1
+        found: list[Found] = []
+        best_coarse = 0.0
+        best: Found | None = None
+        for i, (peak, fitness, pose, _) in enumerate(coarse):
+            if i and coarse[i - 1][0] != peak:
+                if best is not None:
+                    found.append(best)
+                best = None
+            # Refining is the dear part: only poses about as well supported as the best yet.
+            if fitness < max(c.min_coarse_fitness, c.coarse_ratio * best_coarse):
+                continue
+            best_coarse = max(best_coarse, fitness)
+            if i not in allowed:
+                continue
+            refined = self._refine(scene, template, pose)
+            instance = self._verify(scene, template, refined)
+            if instance is not None and (best is None or _choice(instance) > _choice(best)):
+                best = instance
+        if best is not None:
+            found.append(best)
         return found
 
     def _clusters(self, scene: PreparedScene) -> list[tuple[int, np.ndarray, float]]:
@@ -403,7 +443,11 @@ class Detector:
                 thresholds=c.cluster_icp_thresholds_m, keep=c.cluster_icp_keep,
             )  # fmt: skip
             # The cluster lies on the model: a template that cannot explain most of it is not it.
-            poses = poses[share >= c.cluster_min_share]
+            # ... and only poses about as good as the best are worth refining.
+            good = share >= c.cluster_min_share
+            if good.any():
+                good &= share >= share.max() - c.cluster_share_gap
+            poses = poses[good]
             best: Found | None = None
             for pose in _distinct(poses, c.cluster_refine, template.diameter_m * 0.05):
                 instance = self._verify(scene, template, self._refine_on_cluster(scene, template, pose, label))
@@ -499,11 +543,27 @@ class Detector:
             t = azimuth_invariant(t)
         return s, t
 
-    def _coarse_fitness(self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray) -> float:
-        """Share of a few hundred model points with a scene point within two inlier distances."""
+    def _coarse_fitness(
+        self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray, *, label: bool = False
+    ) -> float | tuple[float, int]:
+        """Share of a few hundred model points with a scene point within two inlier distances;
+        with ``label``, also the scene cluster most of those scene points belong to when it
+        holds one object of this template's size (else -1)."""
         moved = transform_points(pose, template.points[template.sparse])
-        distance, _ = scene.tree.query(moved, distance_upper_bound=2 * self.config.inlier_m, workers=1)
-        return float(np.isfinite(distance).mean())
+        distance, index = scene.tree.query(moved, distance_upper_bound=2 * self.config.inlier_m, workers=1)
+        hit = np.isfinite(distance)
+        fitness = float(hit.mean())
+        if not label:
+            return fitness
+        owner = -1
+        if scene.labels is not None and hit.any():
+            owners = scene.labels[index[hit]]
+            owners = owners[owners >= 0]
+            if len(owners):
+                owner = int(np.bincount(owners).argmax())
+                if self._clusters(scene)[owner][2] > self.config.cluster_extent_factor * template.diameter_m:
+                    owner = -1  # several objects: every peak on it may be one
+        return fitness, owner
 
     def _support(
         self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray, distance_m: float
@@ -646,6 +706,27 @@ class Detector:
             coverage,
             explained,
         )
+
+
+def _fit_plane(points: np.ndarray, distance_m: float, sample: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """objectdb's RANSAC plane, its candidates scored on an even sample of at most ``sample``
+    points (a table holds most of them: a sample finds it as surely), then refitted (least
+    squares) to its inliers among all the points."""
+    if sample <= 0 or len(points) <= sample:
+        return fit_plane_ransac(points, distance_m=distance_m)
+    found = fit_plane_ransac(points[:: -(-len(points) // sample)], distance_m=distance_m)
+    if found is None:
+        return None
+    plane = found[0]
+    inliers = np.abs(points @ plane[:3] + plane[3]) < distance_m
+    if inliers.sum() >= 3:
+        centre = points[inliers].mean(axis=0)
+        normal = np.linalg.svd(points[inliers] - centre, full_matrices=False)[2][-1]
+        if normal @ plane[:3] < 0:
+            normal = -normal
+        plane = np.r_[normal, -normal @ centre]
+        inliers = np.abs(points @ plane[:3] + plane[3]) < distance_m
+    return plane, inliers
 
 
 def _choice(found: Found) -> float:

@@ -24,6 +24,8 @@ from scipy.spatial import cKDTree
 
 __all__ = [
     "Cluster",
+    "apply_poses",
+    "pose_residuals",
     "consensus_poses",
     "grid_peaks",
     "hough_clusters",
@@ -105,6 +107,35 @@ def hough_clusters(
     return clusters
 
 
+def apply_poses(poses: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``(H, n, 3)``: the points moved by each of the poses ``(H, 4, 4)`` (one matrix product)."""
+    h = len(poses)
+    stacked = poses[:, :3, :3].transpose(2, 0, 1).reshape(3, 3 * h)  # [j, 3h + i] = R_h[i, j]
+    return (points @ stacked).reshape(len(points), h, 3).transpose(1, 0, 2) + poses[:, None, :3, 3]
+
+
+def pose_residuals(poses: np.ndarray, source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """``(H, n)`` squared distances ``|R_h s_i + t_h - q_i|^2`` of paired points under every pose,
+    as one product of (H, 15) by (15, n) (expanded square; no (H, n, 3) intermediate)."""
+    h, n = len(poses), len(source)
+    r, t = poses[:, :3, :3], poses[:, :3, 3]
+    left = np.concatenate(
+        [r.reshape(h, 9), np.einsum("hi,hij->hj", t, r), t, np.ones((h, 1)), np.einsum("hi,hi->h", t, t)[:, None]],
+        axis=1,
+    )
+    right = np.concatenate(
+        [
+            -2.0 * (target[:, :, None] * source[:, None, :]).reshape(n, 9),  # -2 q^T R s
+            2.0 * source,  # 2 t^T R s
+            -2.0 * target,  # -2 t^T q
+            (np.einsum("ni,ni->n", source, source) + np.einsum("ni,ni->n", target, target))[:, None],
+            np.ones((n, 1)),
+        ],
+        axis=1,
+    )
+    return np.maximum(left @ right.T, 0.0)
+
+
 def kabsch(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
     """4x4 ``target_from_source`` minimising the (weighted) squared distances; batched over a
     leading axis when given (H, n, 3) arrays."""
@@ -115,7 +146,7 @@ def kabsch(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None = 
     total = w.sum(axis=1, keepdims=True)[..., None]
     cs = (w[..., None] * src).sum(axis=1, keepdims=True) / total
     cd = (w[..., None] * dst).sum(axis=1, keepdims=True) / total
-    h = np.einsum("hn,hni,hnj->hij", w, src - cs, dst - cd)
+    h = np.matmul((w[..., None] * (src - cs)).transpose(0, 2, 1), dst - cd)
     u, _, vt = np.linalg.svd(h)
     d = np.sign(np.linalg.det(np.einsum("hij,hjk->hik", u, vt)))
     fix = np.ones((len(h), 3))
@@ -148,7 +179,7 @@ def pose_of_cluster(
         triples = np.stack([rng.choice(n, 3, replace=False) for _ in range(random_triples)])
         fitted = kabsch(template_points[triples], scene_points[triples])
         hypotheses = np.concatenate([hypotheses, fitted])
-    moved = np.einsum("hij,nj->hni", hypotheses[:, :3, :3], template_points) + hypotheses[:, None, :3, 3]
+    moved = apply_poses(hypotheses, template_points)
     inliers = np.linalg.norm(moved - scene_points[None], axis=2) < inlier_m
     best = int(np.argmax(inliers.sum(axis=1)))
     mask = inliers[best]
@@ -327,8 +358,7 @@ def consensus_poses(
     """
     if len(poses) == 0:
         return []
-    moved = np.einsum("hij,nj->hni", poses[:, :3, :3], template_points) + poses[:, None, :3, 3]
-    agree = np.sum((moved - scene_points[None]) ** 2, axis=2) < inlier_m**2
+    agree = pose_residuals(poses, template_points, scene_points) < inlier_m**2
     votes = agree.sum(axis=1)
     out: list[tuple[np.ndarray, int]] = []
     for h in np.argsort(-votes, kind="stable"):

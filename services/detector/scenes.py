@@ -6,6 +6,10 @@ table: a *single view* is one frame back-projected, a *fused scan* several frame
 their true poses. Every object's occlusion is ``1 - visible / visible_alone`` (BOP's visibility
 fraction), from ideal renders with and without the other objects. Points are in the world
 frame, cropped to the table's box; normals point towards the camera that saw them.
+
+*Cluttered* scenes (``clutter=True``) place the objects in a small circle with almost no
+clearance (the builder's layout passed in, its defaults untouched), so that from a low camera
+they touch and hide each other: 0-60% occlusion, as the detector's issue asks for.
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ from scipy.spatial import cKDTree
 from telepick.capture.config import SimCameraSettings
 from telepick.capture.render import TwinRenderer, shade, stereo_depth
 from telepick.robot.assets import asset_path, read_mesh
-from telepick.robot.world import CellWorld, build_world
+from telepick.robot.world import CellLayout, CellWorld, build_world
 
 from .surface import downsample, surface_normals
 
@@ -91,9 +95,26 @@ def make_scene(
     views: int = 4,
     object_names: list[str] | None = None,
     fused_voxel_m: float = 0.002,
+    clutter: bool = False,
+    clutter_radius_m: float = 0.11,
+    clutter_clearance_m: float = 0.004,
 ) -> TwinScene:
-    """A scene of the twin (see the module doc); ``elevation_deg`` sets how much is occluded."""
-    world = build_world(seed=seed, object_count=objects, object_names=object_names)
+    """A scene of the twin (see the module doc); ``elevation_deg`` sets how much is occluded, and
+    ``clutter`` packs the objects within ``clutter_radius_m`` of the table's centre, footprints
+    ``clutter_clearance_m`` apart (the radius grows until they fit)."""
+    if not clutter:
+        world = build_world(seed=seed, object_count=objects, object_names=object_names)
+    else:
+        radius = clutter_radius_m
+        while True:
+            layout = replace(CellLayout(), placement_radius_m=radius, clearance_m=clutter_clearance_m)
+            try:
+                world = build_world(seed=seed, object_count=objects, object_names=object_names, layout=layout)
+                break
+            except ValueError:
+                if radius > CellLayout().placement_radius_m:
+                    raise
+                radius *= 1.25
     rng = np.random.default_rng(seed + 1000)
     camera = _camera()
     renderer = TwinRenderer(camera)
