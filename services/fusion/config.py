@@ -83,6 +83,12 @@ class RegistrationConfig(_Section):
     )
     fallback_motion_factor: float = Field(default=3.0, gt=0)
     fallback_fitness_drop: float = Field(default=0.1, ge=0)
+    degeneracy_ratio: float = Field(
+        default=0.005, ge=0, lt=1,
+        description="Texture-less targets: translation directions with less than this share of the best-constrained "
+        "direction's information (rotations as displacement at the source's radius) are held at the start "
+        "(a slide along a crease; 0: none are)",
+    )
 
     @model_validator(mode="after")
     def _schedule(self) -> RegistrationConfig:

@@ -304,6 +304,7 @@ class ColouredICP:
         texture_threshold: float = 0.006,
         fallback_motion_factor: float = 3.0,
         fallback_fitness_drop: float = 0.1,
+        degeneracy_ratio: float = 0.0,
     ) -> None:
         if not 0.0 <= sigma <= 1.0:
             raise ValueError(f"sigma must lie in [0, 1], got {sigma}")
@@ -324,6 +325,7 @@ class ColouredICP:
         self.texture_threshold = texture_threshold
         self.fallback_motion_factor = fallback_motion_factor
         self.fallback_fitness_drop = fallback_fitness_drop
+        self.degeneracy_ratio = degeneracy_ratio
 
     # Public interface -----------------------------------------------------------------------
     def prepare_targets(self, cloud: Cloud) -> list[Target]:
@@ -399,7 +401,8 @@ class ColouredICP:
             start_fitness, _ = self._fit(sources[-1][0], finest, start)
         informative = finest.colour_informative and self.sigma < 1.0
         run = dict(levels=levels, max_iterations=max_iterations, prior=prior)
-        result = self._run(sources, targets, start, use_colour=informative, **run)
+        # Texture-less: nothing but geometry can pin a slide along a crease, so hold what it leaves free.
+        result = self._run(sources, targets, start, use_colour=informative, hold_free=not informative, **run)
         if not informative:
             return _with_path(result, "geometric:textureless" if self.sigma < 1.0 else "geometric")
         moved = float(np.linalg.norm(result.target_from_source[:3, 3] - start[:3, 3]))
@@ -432,6 +435,7 @@ class ColouredICP:
         start: np.ndarray,
         *,
         use_colour: bool,
+        hold_free: bool = False,
         levels: Sequence[int] | None = None,
         max_iterations: Sequence[int] | None = None,
         prior: PosePrior | None = None,
@@ -447,7 +451,8 @@ class ColouredICP:
             src, src_values = sources[level]
             cap = schedule[level].max_iterations if max_iterations is None else max_iterations[k]
             pose, used, condition, converged = self._lm(
-                src, src_values, targets[level], pose, sigma=sigma, max_iterations=cap, prior=prior
+                src, src_values, targets[level], pose, sigma=sigma, max_iterations=cap, prior=prior,
+                degeneracy_ratio=self.degeneracy_ratio if hold_free else 0.0,
             )
             iterations += used
         fitness, rmse = self._fit(sources[-1][0], targets[len(targets) - 1], pose)
@@ -478,6 +483,7 @@ class ColouredICP:
         sigma: float,
         max_iterations: int,
         prior: PosePrior | None = None,
+        degeneracy_ratio: float = 0.0,
     ) -> tuple[np.ndarray, int, float, bool]:
         """LM at one scale; returns (pose, iterations, condition number, converged)."""
         max_distance = self.correspondence_factor * target.voxel_m
@@ -520,6 +526,7 @@ class ColouredICP:
                 h += weighted.T @ j_c
                 g += weighted.T @ r_c
                 cost += 0.5 * float(np.dot(w_c, r_c * r_c))
+            h_data = h
             condition = float(np.linalg.cond(h))  # of the data alone: how well the points constrain
             prior_scale = 0.0
             if prior is not None:
@@ -529,6 +536,9 @@ class ColouredICP:
                 h = h + prior_scale * h_p
                 g = g + prior_scale * g_p
                 cost += 0.5 * prior_scale * float(e_p @ prior.information() @ e_p)
+            # Directions the points leave (nearly) free (a floor and a wall: sliding along both)
+            # are not stepped along: they stay where the start put them instead of drifting.
+            basis = _constrained_basis(h_data, radius, degeneracy_ratio) if prior is None else None
             if mu < 0:
                 mu = self.lm_tau * float(np.max(np.diag(h)))
             # Damped steps until one lowers the cost on these correspondences (Nielsen's rule).
@@ -536,7 +546,10 @@ class ColouredICP:
             while iterations < max_iterations:
                 iterations += 1
                 try:
-                    xi = np.linalg.solve(h + mu * np.eye(6), -g)
+                    if basis is None:
+                        xi = np.linalg.solve(h + mu * np.eye(6), -g)
+                    else:
+                        xi = basis @ np.linalg.solve(basis.T @ (h + mu * np.eye(6)) @ basis, -(basis.T @ g))
                 except np.linalg.LinAlgError:
                     mu *= nu
                     nu *= 2.0
@@ -551,7 +564,7 @@ class ColouredICP:
                 if prior is not None:
                     e_new = prior.residual(increment @ pose)
                     cost_new += 0.5 * prior_scale * float(e_new @ prior.information() @ e_new)
-                predicted = 0.5 * float(xi @ (mu * xi - g))
+                predicted = -float(g @ xi) - 0.5 * float(xi @ h @ xi)  # the quadratic model's decrease
                 rho = (cost - cost_new) / predicted if predicted > 0 else -1.0
                 if rho > 0:
                     pose = increment @ pose
@@ -566,6 +579,28 @@ class ColouredICP:
             if float(np.linalg.norm(xi[3:]) + radius * np.linalg.norm(xi[:3])) < tolerance:
                 return pose, iterations, condition, True
         return pose, iterations, condition, False
+
+
+def _constrained_basis(h: np.ndarray, radius: float, ratio: float) -> np.ndarray | None:
+    """(6, k) basis of the increments the normal equations ``h`` constrain, or None if all are.
+
+    Rotations are measured by the displacement they give at the source's RMS ``radius`` (so
+    that they compare with translations); an eigen-direction of that scaled ``h`` with less
+    than ``ratio`` times the largest eigenvalue is left out (Zhang, Kaess and Singh 2016:
+    degeneracy-aware solution remapping). ``ratio`` 0 keeps every direction.
+    """
+    if ratio <= 0:
+        return None
+    scale = np.array([1.0 / max(radius, 1e-6)] * 3 + [1.0] * 3)  # xi = scale * (displacements)
+    scaled = h * scale[:, None] * scale[None, :]
+    values, vectors = np.linalg.eigh(scaled)
+    # Only directions that are mostly a translation: a start is often several degrees off,
+    # and holding a rotation there costs more than a slide along a crease does.
+    translational = np.sum(vectors[3:] ** 2, axis=0) > 0.5
+    keep = (values >= ratio * values[-1]) | ~translational
+    if keep.all() or not keep.any():
+        return None
+    return vectors[:, keep] * scale[:, None]
 
 
 def _residuals(
@@ -649,4 +684,5 @@ def get_registration(config: RegistrationConfig) -> ColouredICP:
         texture_threshold=config.texture_threshold,
         fallback_motion_factor=config.fallback_motion_factor,
         fallback_fitness_drop=config.fallback_fitness_drop,
+        degeneracy_ratio=config.degeneracy_ratio,
     )

@@ -111,3 +111,37 @@ def test_fixed_sigma_and_geometry_only_also_converge(livingroom) -> None:
 def test_rejects_a_bad_schedule() -> None:
     with pytest.raises(ValueError):
         RegistrationConfig(voxel_sizes_m=[0.04, 0.02], max_iterations=[10])
+
+
+def test_constrained_basis_leaves_out_a_free_translation() -> None:
+    from telepick.fusion.register import _constrained_basis
+
+    # A floor (normal z) and a wall (normal y): sliding along x is free.
+    rng = np.random.default_rng(3)
+    floor = np.column_stack([rng.uniform(-0.5, 0.5, 2000), rng.uniform(0.0, 0.5, 2000), np.zeros(2000)])
+    wall = np.column_stack([rng.uniform(-0.5, 0.5, 2000), np.zeros(2000), rng.uniform(0.0, 0.5, 2000)])
+    points = np.vstack([floor, wall])
+    normals = np.vstack([np.tile([0.0, 0.0, 1.0], (2000, 1)), np.tile([0.0, 1.0, 0.0], (2000, 1))])
+    jac = np.column_stack([np.cross(points, normals), normals])
+    h = jac.T @ jac
+    basis = _constrained_basis(h, 0.4, 0.005)
+    assert basis is not None and basis.shape == (6, 5)
+    free = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0])
+    np.testing.assert_allclose(basis.T @ free, 0.0, atol=1e-9)  # no step can slide along x
+    assert _constrained_basis(h, 0.4, 0.0) is None
+
+
+def test_a_crease_does_not_slide_away() -> None:
+    """Two planes meeting in a line, moved along it: geometry says nothing about that motion,
+    so the registration stays at its start along the line instead of sliding off."""
+    rng = np.random.default_rng(4)
+    n = 6000
+    floor = np.column_stack([rng.uniform(-0.4, 0.4, n), rng.uniform(0.0, 0.4, n), np.full(n, 0.6)])
+    wall = np.column_stack([rng.uniform(-0.4, 0.4, n), np.zeros(n), rng.uniform(0.2, 0.6, n)])
+    target = Cloud(np.vstack([floor, wall]) + rng.normal(0, 1e-3, (2 * n, 3)), None, None, np.zeros(3))
+    target_from_source = se3_exp(np.array([0.0, 0.0, 0.0, 0.03, 0.004, -0.003]))
+    source = target.transformed(np.linalg.inv(target_from_source))
+    result = get_registration(RegistrationConfig(degeneracy_ratio=0.005)).register(source, target)
+    error = np.linalg.inv(target_from_source) @ result.target_from_source
+    assert abs(error[1, 3]) < 2e-3 and abs(error[2, 3]) < 2e-3, error  # the constrained axes: recovered
+    assert abs(error[0, 3]) <= 0.03 + 2e-3, error  # along the crease: no farther than the start was
