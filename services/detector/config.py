@@ -112,6 +112,20 @@ class DetectionConfig(_Section):
     alternative_min_coverage: float = Field(
         default=0.8, ge=0, le=1, description="Only instances explaining this share of their cluster try them"
     )
+    # Visibility (single views: the sensor's position given, or estimated from the normals).
+    visibility: bool = Field(
+        default=True, description="Judge poses by what the sensor could see of them (single views only)"
+    )
+    min_visible_fitness: float = Field(
+        default=0.45, ge=0, le=1, description="Least share of the model points the sensor could see that are supported"
+    )
+    max_see_through: float = Field(
+        default=0.12, ge=0, le=1, description="Most share of those where the sensor saw past the model's surface"
+    )
+    min_seen_fitness: float = Field(
+        default=0.04, ge=0, le=1, description="Least share of the whole model supported, with a view (min_fitness without)"
+    )
+    viewpoint_sample: int = Field(default=4000, ge=0, description="Points the viewpoint estimate uses (0: all)")
     # Cluster hypotheses (a second generator: one object per Euclidean cluster, see clusters.py).
     hough_hypotheses: bool = Field(default=True, description="The paper's generator (SHOT + Hough); off: clusters only")
     cluster_hypotheses: bool = Field(default=True, description="Also try poses per Euclidean cluster of the scene")

@@ -102,6 +102,8 @@ class PreparedScene:
     cache: dict = field(default_factory=dict, repr=False, compare=False)
     labels: np.ndarray | None = field(default=None, repr=False)  # Euclidean cluster of each point (-1: none)
     plane: np.ndarray | None = None  # the support plane (n, d), n towards the objects, when found
+    viewpoint: np.ndarray | None = None  # the one sensor that saw it all (given or estimated), else None
+    rays: tuple | None = field(default=None, repr=False)  # (tree of unit rays, ranges) of all points from it
 
 
 @dataclass(frozen=True)
@@ -110,7 +112,7 @@ class Found:
 
     name: str
     scene_from_model: np.ndarray
-    score: float  # support (model points explained) x (1 - violation share)
+    score: float  # support (model points explained) x (1 - violation share) x (1 - seen-through share)
     fitness: float  # share of the model's points supported by the scene
     rmse_m: float
     inliers: int
@@ -121,6 +123,8 @@ class Found:
     cluster: int = -1  # the scene cluster holding it (-1: none, or one holding several objects)
     coverage: float = 0.0  # share of that cluster's points it explains
     explained: float = 0.0  # mean over that cluster's points of 1 - distance / explained_m (>= 0)
+    seen: float = 0.0  # share of the model's points the sensor could see that are supported (fitness without a view)
+    through: float = 0.0  # share of those points where the sensor saw past the model's surface
 
 
 def _blas(method: Callable[..., Any]) -> Callable[..., Any]:
@@ -225,6 +229,13 @@ class Detector:
             normals = None if normals is None else np.asarray(normals)[inside]
         raw = downsample(points, c.refine_voxel_m, colours=colours)
         cloud = downsample(points, c.voxel_m, colours=colours, normals=normals)
+        everything = cloud.points  # the support too: what lies behind an object is seen past it
+        seen_from = None
+        if c.visibility:
+            seen_from = (
+                np.asarray(viewpoint, dtype=np.float64) if viewpoint is not None
+                else single_viewpoint(cloud.points, cloud.normals, c.viewpoint_sample)
+            )  # fmt: skip
         first = None
         if c.remove_plane and len(cloud) >= 3:
             # The table (or floor) holds no object and most of the points: leave it out.
@@ -282,9 +293,14 @@ class Detector:
         if c.cluster_hypotheses:
             labels = euclidean_clusters(cloud.points, c.cluster_radius_m, c.cluster_min_points)
         plane = first
+        rays = None
+        if seen_from is not None and len(everything):
+            offsets = everything - seen_from
+            ranges = np.linalg.norm(offsets, axis=1)
+            rays = (cKDTree(offsets / np.maximum(ranges, 1e-9)[:, None]), ranges)
         return PreparedScene(
             cloud.points, normals_, cloud.colours, tree, keypoints, raw, oriented, len(harris),
-            labels=labels, plane=plane,
+            labels=labels, plane=plane, viewpoint=seen_from, rays=rays,
         )  # fmt: skip
 
     @_blas
@@ -661,8 +677,28 @@ class Detector:
         fitness, distance, index = self._support(scene, template, pose, c.inlier_m)
         supported = np.isfinite(distance)
         inliers = int(supported.sum())
-        if inliers < c.min_inliers or fitness < c.min_fitness:
+        if inliers < c.min_inliers:
             return None
+        moved = transform_points(pose, template.points)
+        evidence = None
+        if scene.viewpoint is not None:
+            evidence = view_evidence(scene, moved, template.normals @ pose[:3, :3].T, 2 * c.inlier_m, c.voxel_m)
+        seen, through = fitness, 0.0
+        if evidence is None:
+            if fitness < c.min_fitness:
+                return None
+        else:
+            # Seen from one sensor: judged by what it could see of the posed model (an occluder
+            # hides part of it: no fault of the pose), and where it saw past the model's surface.
+            visible, past = evidence
+            count = max(int(visible.sum()), 1)
+            seen = float(np.count_nonzero(supported & visible)) / count
+            through = float(past.sum()) / count
+            if (
+                fitness < c.min_seen_fitness or visible.sum() < c.min_inliers
+                or seen < c.min_visible_fitness or through > c.max_see_through
+            ):
+                return None
         rmse = float(np.sqrt(np.mean(distance[supported] ** 2)))
         if rmse > c.max_rmse_m:
             return None
@@ -677,7 +713,6 @@ class Detector:
         if violation > c.max_violation:
             return None
         support = np.unique(index[supported])
-        moved = transform_points(pose, template.points)
         cluster, coverage, explained = -1, 0.0, 0.0
         if scene.labels is not None and len(support):
             owners = scene.labels[support]
@@ -694,7 +729,7 @@ class Detector:
         return Found(
             template.name,
             pose,
-            float(inliers * (1.0 - violation)),
+            float(inliers * (1.0 - violation) * (1.0 - through)),
             fitness,
             rmse,
             inliers,
@@ -705,6 +740,8 @@ class Detector:
             cluster,
             coverage,
             explained,
+            seen,
+            through,
         )
 
 
@@ -778,3 +815,75 @@ def _distinct(poses: np.ndarray, count: int, apart_m: float) -> list[np.ndarray]
 def scene_width(scene: PreparedScene, config: DetectionConfig) -> int:
     """Length of the scene's raw descriptors: 1344 with colours (and colour on), else 352."""
     return 1344 if (scene.colours is not None and config.colour) else 352
+
+
+def single_viewpoint(points: np.ndarray, normals: np.ndarray | None, sample: int) -> np.ndarray | None:
+    """The sensor position of a single view, from its normals (signed towards the sensor), or
+    None (no normals, or a fused scan: no one point sees every normal's front).
+
+    Every point of a single view faces the sensor, ``n . (c - p) > 0``; the points on the
+    objects' outlines (their rays graze the surface) pin ``c`` down as the point of that
+    feasible region closest to the scene along the normals' mean: a linear programme.
+    """
+    if normals is None or len(points) < 50:
+        return None
+    from scipy.optimize import linprog
+
+    if sample and len(points) > sample:
+        pick = np.random.default_rng(0).choice(len(points), sample, replace=False)
+        points, normals = points[pick], normals[pick]
+    length = np.linalg.norm(normals, axis=1)
+    ok = length > 1e-6
+    points, normals = points[ok], normals[ok] / length[ok, None]
+    if len(points) < 50:
+        return None
+    mean = normals.mean(axis=0)
+    if np.linalg.norm(mean) < 0.2:
+        return None  # seen from all around
+    mean /= np.linalg.norm(mean)
+    centre = points.mean(axis=0)
+    local = points - centre
+    result = linprog(
+        mean, A_ub=-normals, b_ub=-np.einsum("ij,ij->i", normals, local),
+        bounds=[(-5.0, 5.0)] * 3, method="highs",
+    )  # fmt: skip
+    if result.status != 0 or result.x is None:
+        return None
+    viewpoint = np.asarray(result.x)
+    if np.linalg.norm(viewpoint) > 4.9 or viewpoint @ mean <= 0:
+        return None  # unbounded along a direction: not one sensor
+    return viewpoint + centre
+
+
+def view_evidence(
+    scene: PreparedScene, moved: np.ndarray, moved_normals: np.ndarray, margin_m: float, ray_m: float
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """For posed model points seen from the scene's viewpoint: (visible, seen through), boolean.
+
+    Visible: facing the sensor, and the scene has points along its ray, none of them in
+    front of it by more than ``margin_m`` (so an occluder or the object's own other side does
+    not hide it). Seen through: visible, and every scene point on its ray lies behind it by
+    more than ``margin_m``: the sensor saw past where the model's surface would be.
+    """
+    if scene.viewpoint is None or scene.rays is None:
+        return None
+    tree, ranges = scene.rays
+    offsets = moved - scene.viewpoint
+    distance = np.linalg.norm(offsets, axis=1)
+    facing = np.einsum("ij,ij->i", moved_normals, -offsets) > 0.1 * distance
+    visible = np.zeros(len(moved), dtype=bool)
+    through = np.zeros(len(moved), dtype=bool)
+    if not facing.any():
+        return visible, through
+    at = np.flatnonzero(facing)
+    rays = offsets[at] / distance[at, None]
+    angle = ray_m / float(np.median(distance[at]))
+    d, index = tree.query(rays, k=8, distance_upper_bound=angle, workers=1)
+    found = np.isfinite(d)
+    r = np.where(found, ranges[np.minimum(index, len(ranges) - 1)], np.nan)
+    any_found = found.any(axis=1)
+    nearest = np.where(found, r, np.inf).min(axis=1)
+    mine = distance[at]
+    visible[at] = any_found & (nearest >= mine - margin_m)
+    through[at] = any_found & (nearest > mine + margin_m)
+    return visible, through
