@@ -150,7 +150,9 @@ class TrackingConfig(_Section):
     is taken as a registration failure (a slide along planes, a wrong
     minimum at little overlap): the plausible tracked result, else the prior itself, is kept.
     ``prior_sigma_*`` make the prior a Gaussian term of the registration's objective (a maximum a
-    posteriori pose; see telepick.fusion.register).
+    posteriori pose; see telepick.fusion.register), with the points worth ``prior_data_points``
+    independent residuals against it; directions the points barely constrain are held at the
+    prior (``registration.degeneracy_ratio``).
     """
 
     enabled: bool = True
@@ -178,6 +180,12 @@ class TrackingConfig(_Section):
         default=0.003, gt=0, description="The prior's error per axis (1 sigma), metres; None: no prior term"
     )
     prior_sigma_deg: float = Field(default=0.3, gt=0, description="The prior's rotation error per axis, degrees")
+    prior_data_points: float | None = Field(
+        default=0.2, gt=0,
+        description="What the registration's points weigh against the prior term, in independent residuals "
+        "(their errors are correlated: the model's drift, voxel sampling); None: each point is one. "
+        "Counted one each, a table with a few parts (sliding barely constrained) walks 1-2 cm off a 2 mm prior",
+    )
     max_correction_m: float = Field(default=0.03, gt=0, description="Largest believable prior error, metres")
     max_correction_deg: float = Field(default=2.0, gt=0, description="Largest believable prior error, degrees")
 

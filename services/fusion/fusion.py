@@ -197,7 +197,9 @@ class Fusion:
             centre = prior @ self._bias
         belief = None
         if prior is not None and track.prior_sigma_m is not None:
-            belief = PosePrior(prior, track.prior_sigma_m, np.radians(track.prior_sigma_deg))
+            belief = PosePrior(
+                prior, track.prior_sigma_m, np.radians(track.prior_sigma_deg), data_points=track.prior_data_points
+            )
         tracked: RegistrationResult | None = None
         if prior is not None and track.enabled:
             # A prior: some scales only, a coarse-voxel source, few iterations.

@@ -114,11 +114,19 @@ class RegistrationResult:
 @dataclass(frozen=True, slots=True)
 class PosePrior:
     """A Gaussian prior on ``target_from_source``: standard deviation per axis of the camera
-    centre (metres) and of the rotation (radians)."""
+    centre (metres) and of the rotation (radians).
+
+    ``data_points``: how many independent residuals the registration's points are worth against
+    the prior (None: every point is one). Their errors are correlated (a model that drifted, the
+    sampling of a voxel grid), so counting each as independent makes the data look thousands of
+    times surer than it is: on a scene that pins the pose down poorly (a table with a few parts)
+    the registration then walks away from a good prior frame after frame.
+    """
 
     pose: np.ndarray
     sigma_m: float
     sigma_rad: float
+    data_points: float | None = None
 
     def residual(self, pose: np.ndarray) -> np.ndarray:
         """``e`` = (rotation vector of ``R R_prior^T``, ``t - t_prior``), (6,)."""
@@ -532,13 +540,19 @@ class ColouredICP:
             if prior is not None:
                 # In the data's units: the robust variance of the point-to-plane residuals.
                 prior_scale = (1.4826 * float(np.median(np.abs(r_g)))) ** 2 + 1e-12
+                if prior.data_points is not None:
+                    # The points' errors are not independent (the model's own drift, sampling):
+                    # they count as ``data_points`` residuals, not as one each.
+                    prior_scale *= max(len(valid) / prior.data_points, 1.0)
                 h_p, g_p, e_p = prior.normal_equations(pose)
                 h = h + prior_scale * h_p
                 g = g + prior_scale * g_p
                 cost += 0.5 * prior_scale * float(e_p @ prior.information() @ e_p)
             # Directions the points leave (nearly) free (a floor and a wall: sliding along both)
             # are not stepped along: they stay where the start put them instead of drifting.
-            basis = _constrained_basis(h_data, radius, degeneracy_ratio) if prior is None else None
+            # With a prior the start is the prior, within its small error: rotations the points
+            # leave free (a turn about a floor's normal) are held there too.
+            basis = _constrained_basis(h_data, radius, degeneracy_ratio, rotations=prior is not None)
             if mu < 0:
                 mu = self.lm_tau * float(np.max(np.diag(h)))
             # Damped steps until one lowers the cost on these correspondences (Nielsen's rule).
@@ -581,23 +595,24 @@ class ColouredICP:
         return pose, iterations, condition, False
 
 
-def _constrained_basis(h: np.ndarray, radius: float, ratio: float) -> np.ndarray | None:
+def _constrained_basis(h: np.ndarray, radius: float, ratio: float, *, rotations: bool = False) -> np.ndarray | None:
     """(6, k) basis of the increments the normal equations ``h`` constrain, or None if all are.
 
     Rotations are measured by the displacement they give at the source's RMS ``radius`` (so
     that they compare with translations); an eigen-direction of that scaled ``h`` with less
     than ``ratio`` times the largest eigenvalue is left out (Zhang, Kaess and Singh 2016:
-    degeneracy-aware solution remapping). ``ratio`` 0 keeps every direction.
+    degeneracy-aware solution remapping). ``ratio`` 0 keeps every direction. Directions that
+    are mostly a rotation are left out too only with ``rotations`` (a start from a prior).
     """
     if ratio <= 0:
         return None
     scale = np.array([1.0 / max(radius, 1e-6)] * 3 + [1.0] * 3)  # xi = scale * (displacements)
     scaled = h * scale[:, None] * scale[None, :]
     values, vectors = np.linalg.eigh(scaled)
-    # Only directions that are mostly a translation: a start is often several degrees off,
-    # and holding a rotation there costs more than a slide along a crease does.
+    # Without a prior only directions that are mostly a translation: a start is often several
+    # degrees off, and holding a rotation there costs more than a slide along a crease does.
     translational = np.sum(vectors[3:] ** 2, axis=0) > 0.5
-    keep = (values >= ratio * values[-1]) | ~translational
+    keep = (values >= ratio * values[-1]) | (~translational & (not rotations))
     if keep.all() or not keep.any():
         return None
     return vectors[:, keep] * scale[:, None]

@@ -101,9 +101,9 @@ def test_replayed_twin_scan_fuses_onto_the_meshes(recording) -> None:
     stats, cloud = asyncio.run(replay_into_service(path))
     assert len(stats) == FRAMES and all(s.ok for s in stats), [s.reason for s in stats if not s.ok]
     assert [s.sequence for s in stats] == list(range(FRAMES))  # every frame replayed, in order
-    # Poses: within the prior's trust region of the truth (the prior: 2 mm, 0.2 deg). At 160x120 with
-    # ten frames over the whole scan consecutive views overlap little and registration can lose
-    # to the prior by a centimetre or two (see the report); the model is what this test checks.
+    # Poses: within the prior's trust region of the truth (the prior: 2 mm, 0.2 deg); the tight
+    # check of poses and model at the twin's 2 mm spacing is the next test. Here: the service,
+    # fed by a replay, at its default 1 cm spacing.
     dataset = read_dataset(directory)
     for index, s in enumerate(stats):
         truth = dataset.groundtruth[dataset.frames[index].timestamp]
@@ -112,8 +112,7 @@ def test_replayed_twin_scan_fuses_onto_the_meshes(recording) -> None:
     # The model: on the meshes (accuracy) ...
     assert len(cloud.points) == stats[-1].model_points > 1000
     distance = distance_to(mesh_scene(directory)[0], cloud.points)
-    # Tolerance: the model spacing (1 cm). Texture-less, ten views with little overlap: the
-    # registration does not yet beat the twin's 2 mm prior here (median 3-8 mm seen, issue #4).
+    # Tolerance: the model spacing (1 cm).
     assert np.median(distance) < 0.01, np.median(distance)
     assert np.mean(distance < 0.015) > 0.8, np.mean(distance < 0.015)
     # ... and every object seen and rebuilt: model points on each object's mesh.
@@ -123,3 +122,30 @@ def test_replayed_twin_scan_fuses_onto_the_meshes(recording) -> None:
         scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
         on_object = distance_to(scene, cloud.points) < 0.005
         assert on_object.sum() > 10, (name, int(on_object.sum()))
+
+
+def test_prior_tracking_stays_on_the_prior_on_a_twin_scan(recording) -> None:
+    """Fused with the robot's prior (2 mm, 0.2 deg hand-eye error) at the twin's 2 mm model spacing,
+    the poses stay within the prior's error of the truth and the model on the meshes: the
+    registration's points, counted one independent residual each, used to drag the poses of this
+    texture-less table scene 1-2 cm off along the table (issue #4; with ``prior_data_points=None``
+    this test sees 12 mm)."""
+    from telepick.fusion.config import ModelConfig
+    from telepick.fusion.fusion import Fusion
+
+    directory, _ = recording
+    fusion = Fusion(FusionSettings(model=ModelConfig(dedup_radius_m=0.002)))  # the twin's spacing
+    dataset = read_dataset(directory)
+    errors = []
+    for index in range(len(dataset)):
+        s = fusion.register_frame(load_frame(dataset, index).model_copy(update={"sequence": index}))
+        assert s.ok, s.reason
+        truth = dataset.groundtruth[dataset.frames[index].timestamp]
+        error = np.linalg.inv(truth) @ np.asarray(s.world_from_camera)
+        angle = np.degrees(np.arccos(np.clip((np.trace(error[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
+        errors.append((float(np.linalg.norm(error[:3, 3])), float(angle)))
+    translation, rotation = np.array(errors).T
+    assert translation.max() < 0.004, translation  # the prior alone: 2 mm
+    assert rotation.max() < 0.4, rotation  # the prior alone: 0.2 deg
+    distance = distance_to(mesh_scene(directory)[0], fusion.model.points)
+    assert np.median(distance) < 0.003, np.median(distance)
