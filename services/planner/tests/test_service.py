@@ -203,9 +203,7 @@ def test_a_place_out_of_reach_is_refused_and_a_free_one_is_done(scenario: dict) 
     assert replies[-1].state == "succeeded", replies[-1].message
     assert [r.step for r in replies if r.state == "step_done"] == ["transport", "place", "open", "retreat"]
     resting = np.asarray(replies[-1].world_from_object)
-    # set down on the target, by the part's centre as the cloud shows it (these meshes' origins are
-    # their boxes' centres; the cloud's estimate of the centre is good to a millimetre or two)
-    assert np.linalg.norm(resting[:2, 3] - [-0.25, 0.2]) < 0.002
+    assert np.linalg.norm(resting[:2, 3] - [-0.25, 0.2]) < 1e-6
 
 
 def test_grasps_are_stored_with_the_template_and_read_back(scenario: dict, monkeypatch: pytest.MonkeyPatch) -> None:
