@@ -67,11 +67,6 @@ class SequenceSettings:
     # Fused clouds smear an object's top edges outwards: cloud points no higher than its top
     # and within this much of its footprint are taken as the object's own (not obstacles).
     halo_m: float = 0.025
-    # A part is set down by the centre of its cloud points (at least this many, at most this far
-    # from the detected model's centre), so a part detected turned about a near-symmetry still
-    # lands on the target.
-    min_centre_points: int = 50
-    max_centre_shift_m: float = 0.02
     closeness_weight: float = 2.0  # rank: grasp score - weight * max joint change to the pre-grasp
     planner: str = "rrtconnect"
     plan_time_s: float = 1.0
@@ -110,7 +105,6 @@ class HeldObject:
     tcp_from_object: np.ndarray
     world_from_object_at_pick: np.ndarray
     width_m: float
-    centre_in_object: np.ndarray | None = None  # where the cell model saw its centre (object frame)
 
 
 @dataclass(frozen=True)
@@ -280,10 +274,7 @@ class Sequencer:
                     continue
                 transit_time = time.perf_counter() - plan_start
                 tcp_from_object = np.linalg.inv(feasible.world_from_tcp) @ world_from_object
-                held = HeldObject(
-                    instance_id, np.asarray(vertices_in_object), tcp_from_object, world_from_object, feasible.grasp.width_m,
-                    centre_in_object=self._observed_centre(vertices_in_object, world_from_object, feasible.world_from_tcp),
-                )  # fmt: skip
+                held = HeldObject(instance_id, np.asarray(vertices_in_object), tcp_from_object, world_from_object, feasible.grasp.width_m)
                 steps = [
                     Step("pre-grasp", self._time(transit, line=False), compute_time_s=transit_time),
                     Step("pre-shape", gripper_width_m=feasible.open_width_m),
@@ -407,8 +398,6 @@ class Sequencer:
         # The object's centre (of its bounding box) goes over the target, not its model's origin,
         # which a mesh may put anywhere.
         centre = (vertices.min(axis=0) + vertices.max(axis=0)) / 2
-        if held.centre_in_object is not None:
-            centre = np.asarray(held.centre_in_object, dtype=float)
         footprint_radius = float(np.linalg.norm(((vertices - centre) @ rotation.T)[:, :2], axis=1).max())
         surface = self.cell.surface_height(target[:2], footprint_radius + 0.005)
         if surface > self.cell.table_height_m + 0.015:
@@ -472,33 +461,6 @@ class Sequencer:
         checker.detach()
         why = "; ".join(f"{reason} ({count})" for reason, count in reasons.most_common(3))
         raise SequenceError(f"cannot place {held.instance_id} at ({target[0]:.3f}, {target[1]:.3f}, {target[2]:.3f}): {why}")
-
-    def _observed_centre(
-        self, vertices_in_object: np.ndarray, world_from_object: np.ndarray, world_from_tcp: np.ndarray
-    ) -> np.ndarray | None:
-        """Where the held part's centre really is, in the detected object's frame (None: unknown).
-
-        The cell model's points in the part's box (above the table) show where the part lies; a
-        part detected turned about a near-symmetry sits there, not where the turned model's
-        centre is. Along the fingers' closing axis the coupled 2F-85 centres the part itself, so
-        only the shift across it is kept. Placing by this centre puts the part on the target.
-        """
-        vertices = np.asarray(vertices_in_object, dtype=float)
-        points = np.asarray(self.cell.cloud_points, dtype=float).reshape(-1, 3)
-        points = points[points[:, 2] > self.cell.table_height_m + self.cell.surface_band_m]
-        points = points[_object_region(vertices, world_from_object).contains(points)]
-        if len(points) < self.settings.min_centre_points:
-            return None
-        # The points' footprint against the detected model's (world axes; their 1-99 % range
-        # against the hull's extremes: fusion's edge smear widens both sides alike).
-        hull = vertices @ world_from_object[:3, :3].T + world_from_object[:3, 3]
-        low, high = np.percentile(points[:, :2], [1, 99], axis=0)
-        shift = np.append((low + high) / 2 - (hull[:, :2].min(axis=0) + hull[:, :2].max(axis=0)) / 2, 0.0)
-        if np.linalg.norm(shift) > self.settings.max_centre_shift_m:
-            return None  # not this part's points alone: trust the detection
-        closing = world_from_tcp[:3, 0]
-        shift -= closing * (shift @ closing)
-        return (vertices.min(axis=0) + vertices.max(axis=0)) / 2 + world_from_object[:3, :3].T @ shift
 
     def object_placed(self, held: HeldObject, world_from_object: np.ndarray) -> None:
         """Remember a placed object: its hull stands at the new place (the old one is empty)."""

@@ -131,11 +131,7 @@ def test_an_unreachable_place_is_refused_with_a_clear_reason(model: RobotModel, 
         sequencer.plan_place(start, held, np.array([1.5, 0.0, 0.4]))
 
 
-@pytest.mark.parametrize("believed_off_m", [(0.0, 0.0), (0.01, 0.0), (0.0, 0.01)])
-def test_one_pick_and_place_in_the_twin(model: RobotModel, start: np.ndarray, believed_off_m: tuple[float, float]) -> None:
-    """Pick and place with the true pose, and with poses 1 cm off (what a part detected turned
-    about a near-symmetry gives): either way the part's centre ends on the target, as the cell
-    model's points show where the part really is (and the fingers centre it as they close)."""
+def test_one_pick_and_place_in_the_twin(model: RobotModel, start: np.ndarray) -> None:
     from telepick.messages import Trajectory
     from telepick.messages.robot_sim import ExecuteState, GripperCommand
     from telepick.robot.kinematics import JOINT_NAMES
@@ -160,9 +156,7 @@ def test_one_pick_and_place_in_the_twin(model: RobotModel, start: np.ndarray, be
                 while not gripper.done.is_set():
                     driver.advance(0.01)
 
-    believed = body.world_from_body.copy()
-    believed[:2, 3] += believed_off_m
-    pick = sequencer.plan_pick(driver.q, instance_id=body.name, world_from_object=believed,
+    pick = sequencer.plan_pick(driver.q, instance_id=body.name, world_from_object=body.world_from_body.copy(),
                                grasps=antipodal_grasps(points, normals), vertices_in_object=body.hull_vertices)  # fmt: skip
     run(pick.steps)
     assert world.holding == body.name
