@@ -22,6 +22,7 @@ import numpy as np
 
 from telepick.objectdb.files import load_model
 from telepick.robot.assets import asset_path, object_catalogue, read_mesh
+from telepick.transforms import rotation_angle_deg
 
 from .detector import Detector
 from .keypoints import iss_keypoints
@@ -112,8 +113,7 @@ def _closest_symmetric(estimate: np.ndarray, truth: np.ndarray, vertices: np.nda
 
 def _errors(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
     translation = float(np.linalg.norm(estimate[:3, 3] - truth[:3, 3]))
-    r = estimate[:3, :3].T @ truth[:3, :3]
-    return translation, float(np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1))))
+    return translation, rotation_angle_deg(estimate[:3, :3].T @ truth[:3, :3])
 
 
 def score(scene: TwinScene, detections: list[tuple[str, np.ndarray]], meshes: dict[str, np.ndarray],

@@ -21,35 +21,14 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, cKDTree
 
 __all__ = [
     "axis_rotations",
     "batched_icp",
-    "euclidean_clusters",
     "initial_poses",
     "rest_rotations",
 ]
-
-
-def euclidean_clusters(points: np.ndarray, radius_m: float, min_points: int) -> np.ndarray:
-    """Label (N,) of each point's connected cluster (points closer than ``radius_m`` joined);
-    clusters of fewer than ``min_points`` get -1. Labels are numbered largest first."""
-    n = len(points)
-    if n == 0:
-        return np.zeros(0, dtype=np.int64)
-    pairs = cKDTree(points).query_pairs(radius_m, output_type="ndarray")
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    _, labels = connected_components(graph, directed=False)
-    sizes = np.bincount(labels)
-    order = np.argsort(-sizes, kind="stable")
-    rank = np.empty_like(order)
-    rank[order] = np.arange(len(order))
-    labels = rank[labels]
-    sizes = sizes[order]
-    return np.where(sizes[labels] >= min_points, labels, -1).astype(np.int64)
 
 
 def axis_rotations() -> np.ndarray:

@@ -39,9 +39,9 @@ from scipy.spatial import cKDTree
 from telepick.fusion.cloud import Cloud, transform_points
 from telepick.fusion.preprocess import query_workers
 from telepick.fusion.register import ColouredICP, Scale
-from telepick.objectdb.segment import fit_plane_ransac
+from telepick.objectdb.segment import euclidean_clusters, fit_plane_ransac
 
-from .clusters import batched_icp, euclidean_clusters, initial_poses, rest_rotations
+from .clusters import batched_icp, initial_poses, rest_rotations
 from .config import DetectionConfig
 from .descriptors import azimuth_invariant, rgb_to_lab, shape_part, shot_descriptors
 from .grouping import consensus_poses, grid_peaks, match_knn, normal_pose_votes
@@ -291,7 +291,7 @@ class Detector:
         oriented = normals is not None or viewpoint is not None
         labels = None
         if c.cluster_hypotheses:
-            labels = euclidean_clusters(cloud.points, c.cluster_radius_m, c.cluster_min_points)
+            labels = euclidean_clusters(cloud.points, distance_m=c.cluster_radius_m, min_points=c.cluster_min_points)
         plane = first
         rays = None
         if seen_from is not None and len(everything):

@@ -22,6 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from telepick.transforms import rotation_angle_deg
+
 __all__ = [
     "Cluster",
     "apply_poses",
@@ -378,6 +380,5 @@ def consensus_poses(
 
 
 def _close(a: np.ndarray, b: np.ndarray, degrees: float, metres: float) -> bool:
-    r = a[:3, :3].T @ b[:3, :3]
-    angle = np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)))
+    angle = rotation_angle_deg(a[:3, :3].T @ b[:3, :3])
     return bool(angle < degrees and np.linalg.norm(a[:3, 3] - b[:3, 3]) < metres)

@@ -22,6 +22,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from telepick.messages import FrameStats, RGBDFrame
+from telepick.transforms import rotation_angle_deg
 
 from .cloud import Cloud
 from .coarse import fpfh_ransac
@@ -300,7 +301,7 @@ class Fusion:
         if len(self.model) - kept.model_points > m.target_reuse_growth * max(len(kept.pyramid.cloud), 1):
             return False
         motion = np.linalg.inv(kept.world_from_camera) @ guess
-        angle = np.degrees(np.arccos(np.clip((np.trace(motion[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
+        angle = rotation_angle_deg(motion)
         return bool(np.linalg.norm(motion[:3, 3]) <= m.target_reuse_translation_m and angle <= m.target_reuse_rotation_deg)
 
     def _visible(self, guess: np.ndarray, frame: RGBDFrame, *, margin_m: float, pad_px: float = 0.0) -> Cloud:
@@ -352,7 +353,7 @@ class Fusion:
             return True
         m = self.settings.model
         delta = np.linalg.inv(last) @ pose
-        angle = np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1.0, 1.0)))
+        angle = rotation_angle_deg(delta)
         return bool(np.linalg.norm(delta[:3, 3]) >= m.merge_min_translation_m or angle >= m.merge_min_rotation_deg)
 
     def _initial_guess(self, frame: RGBDFrame) -> tuple[np.ndarray, str]:

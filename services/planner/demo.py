@@ -55,6 +55,7 @@ from telepick.messages.detector import DetectRequest
 from telepick.messages.planner import PickRequest, PlaceRequest, PlanProgress
 from telepick.messages.robot_sim import World
 from telepick.runtime import TWIN_ENV, twin_env
+from telepick.transforms import rotation_angle_deg
 from telepick.up import stop_processes
 
 __all__ = ["DemoError", "choose_target", "pose_errors", "run_demo"]
@@ -84,9 +85,7 @@ class DemoError(Exception):
 def pose_errors(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
     """Translation (mm) and rotation (deg) between two poses."""
     translation = float(np.linalg.norm(estimate[:3, 3] - truth[:3, 3]) * 1000)
-    rotation = estimate[:3, :3].T @ truth[:3, :3]
-    angle = float(np.degrees(np.arccos(np.clip((np.trace(rotation) - 1) / 2, -1.0, 1.0))))
-    return translation, angle
+    return translation, rotation_angle_deg(estimate[:3, :3].T @ truth[:3, :3])
 
 
 def choose_target(

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from telepick.detector.clusters import axis_rotations, euclidean_clusters
+from telepick.detector.clusters import axis_rotations
+from telepick.objectdb.segment import euclidean_clusters
 
 
 def test_axis_rotations_are_the_24_proper_ones() -> None:
@@ -18,7 +19,7 @@ def test_euclidean_clusters_separate_blobs_and_drop_noise() -> None:
     rng = np.random.default_rng(0)
     blobs = [rng.normal(centre, 0.01, (200, 3)) for centre in ([0, 0, 0], [0.2, 0, 0], [0, 0.3, 0])]
     noise = np.array([[1.0, 1.0, 1.0]])
-    labels = euclidean_clusters(np.vstack(blobs + [noise]), 0.02, 10)
+    labels = euclidean_clusters(np.vstack(blobs + [noise]), distance_m=0.02, min_points=10)
     assert labels[-1] == -1
     assert len(set(labels[:-1])) == 3
     assert all(len(set(labels[i * 200 : (i + 1) * 200])) == 1 for i in range(3))
