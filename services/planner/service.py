@@ -378,14 +378,20 @@ class PlannerNode:
                     yield progress
                 self.held = plan.held
             except (SequenceError, TelepickError) as error:
-                reason = getattr(error, "reason", None) or str(error)
-                self._stop(f"pick {instance} failed")
-                log.warning("pick %s failed: %s", instance, reason)
-                yield PlanProgress(stamp_nanos=time.time_ns(), action="pick", instance_id=instance, state="failed",
-                                   message=reason, robot_time_s=robot_s, compute_time_s=time.perf_counter() - started - robot_s)  # fmt: skip
+                yield self._failed("pick", instance, error, started=started, robot_s=robot_s)
                 return
             yield PlanProgress(stamp_nanos=time.time_ns(), action="pick", instance_id=instance, state="succeeded",
                                message=f"holding {instance}", robot_time_s=robot_s, compute_time_s=compute_s)  # fmt: skip
+
+    def _failed(self, action: str, instance: str, error: Exception, *, started: float, robot_s: float) -> PlanProgress:
+        """Stop the arm and say why the request failed (the final reply)."""
+        reason = getattr(error, "reason", None) or str(error)
+        self._stop(f"{action} {instance} failed")
+        log.warning("%s %s failed: %s", action, instance, reason)
+        return PlanProgress(
+            stamp_nanos=time.time_ns(), action=action, instance_id=instance, state="failed", message=reason,
+            robot_time_s=robot_s, compute_time_s=time.perf_counter() - started - robot_s,
+        )  # fmt: skip
 
     async def on_place(self, request: Request) -> AsyncIterator[PlanProgress]:
         wanted = request.decode(PlaceRequest)
@@ -421,11 +427,7 @@ class PlannerNode:
                         progress = progress.model_copy(update={"world_from_object": resting})
                     yield progress
             except (SequenceError, TelepickError) as error:
-                reason = getattr(error, "reason", None) or str(error)
-                self._stop(f"place {instance} failed")
-                log.warning("place %s failed: %s", instance, reason)
-                yield PlanProgress(stamp_nanos=time.time_ns(), action="place", instance_id=instance, state="failed",
-                                   message=reason, robot_time_s=robot_s, compute_time_s=time.perf_counter() - started - robot_s)  # fmt: skip
+                yield self._failed("place", instance, error, started=started, robot_s=robot_s)
                 return
             yield PlanProgress(stamp_nanos=time.time_ns(), action="place", instance_id=instance, state="succeeded",
                                message=f"placed {instance}", robot_time_s=robot_s, compute_time_s=compute_s,

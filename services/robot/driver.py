@@ -8,13 +8,15 @@ rate.
 
 from __future__ import annotations
 
+import asyncio
 from abc import ABC, abstractmethod
 from collections.abc import AsyncIterator, Callable
+from typing import Any
 
 from telepick.messages import JointState, Trajectory
-from telepick.messages.robot_sim import ExecuteProgress, GripperCommand, GripperState
+from telepick.messages.robot_sim import ExecuteProgress, ExecuteState, GripperCommand, GripperState
 
-__all__ = ["RobotDriver", "StateCallback"]
+__all__ = ["RobotDriver", "StateCallback", "follow_motion"]
 
 StateCallback = Callable[[JointState], None]
 
@@ -51,3 +53,20 @@ class RobotDriver(ABC):
     @abstractmethod
     async def run(self, on_state: StateCallback) -> None:
         """The control loop; runs until cancelled, calling ``on_state`` at the state rate."""
+
+
+async def follow_motion(
+    motion: Any, progress: Callable[[Any, ExecuteState, str], ExecuteProgress], period_s: float
+) -> AsyncIterator[ExecuteProgress]:
+    """A motion's replies: accepted, then progress every ``period_s`` until done, then its outcome.
+
+    ``motion`` has ``done`` (an asyncio.Event), ``outcome`` and ``message``; ``progress``
+    makes one reply of it (each driver knows its own clock and joint positions).
+    """
+    yield progress(motion, ExecuteState.RUNNING, "accepted")
+    while not motion.done.is_set():
+        try:
+            await asyncio.wait_for(motion.done.wait(), period_s)
+        except TimeoutError:
+            yield progress(motion, ExecuteState.RUNNING, "")
+    yield progress(motion, motion.outcome, motion.message)

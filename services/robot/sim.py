@@ -24,7 +24,7 @@ import numpy as np
 from telepick.messages import JointState, RobotMode, SafetyStatus, Trajectory
 from telepick.messages.robot_sim import ExecuteProgress, ExecuteState, GripperCommand, GripperState
 
-from .driver import RobotDriver, StateCallback
+from .driver import RobotDriver, StateCallback, follow_motion
 from .kinematics import GRIPPER_MAX_WIDTH_M, JOINT_NAMES, JointLimits, RobotModel
 from .trajectory import JointSpline, TrajectoryRejected, check_limits
 from .world import CellWorld
@@ -200,13 +200,8 @@ class SimDriver(RobotDriver):
 
     async def execute(self, trajectory: Trajectory) -> AsyncIterator[ExecuteProgress]:
         motion = self.start(trajectory)
-        yield self._progress(motion, ExecuteState.RUNNING, "accepted")
-        while not motion.done.is_set():
-            try:
-                await asyncio.wait_for(motion.done.wait(), self.progress_period_s)
-            except TimeoutError:
-                yield self._progress(motion, ExecuteState.RUNNING)
-        yield self._progress(motion, motion.outcome, motion.message)
+        async for progress in follow_motion(motion, self._progress, self.progress_period_s):
+            yield progress
 
     def stop(self, reason: str = "") -> None:
         self.sync()

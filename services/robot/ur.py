@@ -32,7 +32,7 @@ from telepick.messages import JointState, RobotMode, SafetyStatus, Trajectory
 from telepick.messages.robot_sim import ExecuteProgress, ExecuteState, GripperCommand, GripperState
 
 from .config import URSettings
-from .driver import RobotDriver, StateCallback
+from .driver import RobotDriver, StateCallback, follow_motion
 from .gripper_socket import GripperError, RobotiqSocketGripper
 from .kinematics import GRIPPER_MAX_WIDTH_M, JOINT_NAMES, JointLimits, RobotModel
 from .recovery import ControllerView, Fault, Step, diagnose, plan
@@ -342,13 +342,8 @@ class URDriver(RobotDriver):
         if not self._send("trajectory", motion.ident, spline.times.tolist(), spline.positions.tolist(), spline.velocities.tolist()):
             self._motion = None
             raise TrajectoryRejected("the RTDE worker is not running")
-        yield self._progress(motion, ExecuteState.RUNNING, "accepted")
-        while not motion.done.is_set():
-            try:
-                await asyncio.wait_for(motion.done.wait(), self.progress_period_s)
-            except TimeoutError:
-                yield self._progress(motion, ExecuteState.RUNNING)
-        yield self._progress(motion, motion.outcome, motion.message)
+        async for progress in follow_motion(motion, self._progress, self.progress_period_s):
+            yield progress
 
     def _progress(self, motion: _Motion, state: ExecuteState, message: str = "") -> ExecuteProgress:
         elapsed = min(max(time.monotonic() - motion.started, 0.0), motion.duration_s)
