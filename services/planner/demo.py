@@ -22,7 +22,7 @@ instead (no router, no ports: for tests; the robot's control loop then shares th
    table (chosen on the cell model), and check in ``sim/world`` where it really lies.
 
 The report (``--report``): per object ``name``, ``detect_error_mm``/``deg`` (detected vs true
-pose; null when not detected), ``picked``, ``placed_error_mm`` (where its centre lies vs where
+pose; null when not detected), ``picked``, ``placed_error_mm`` (where its centre of mass lies vs where
 the planner set it down), ``robot_time_s``, ``compute_time_s``, ``handling_time_s`` (pick request to the
 object released at its target), plus totals.
 """
@@ -88,6 +88,9 @@ def pose_errors(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
     return translation, rotation_angle_deg(estimate[:3, :3].T @ truth[:3, :3])
 
 
+PLACE_TARGETS = 3  # targets tried for one part before the demo gives up on placing it
+
+
 def choose_target(
     occupied_xy: np.ndarray,
     *,
@@ -96,14 +99,18 @@ def choose_target(
     rng: np.random.Generator,
     table_half_m: tuple[float, float] = (0.6, 0.4),
     reach_m: float = 0.40,
+    min_reach_m: float = 0.16,
     clearance_m: float = 0.03,
 ) -> np.ndarray | None:
-    """A free place on the table: no cell-model point within the object's radius + clearance."""
+    """A free place on the table: no cell-model point within the object's radius + clearance,
+    between ``min_reach_m`` and ``reach_m`` from the arm's base axis (the hanging UR5e cannot
+    point its tool down within its shoulder offset, d4 = 0.133 m, of that axis)."""
     from scipy.spatial import cKDTree
 
     tree = cKDTree(occupied_xy) if len(occupied_xy) else None
     candidates = rng.uniform([-reach_m, -reach_m], [reach_m, reach_m], (400, 2))
-    candidates = candidates[np.linalg.norm(candidates, axis=1) <= reach_m]
+    distance = np.linalg.norm(candidates, axis=1)
+    candidates = candidates[(distance <= reach_m) & (distance >= min_reach_m)]
     margin = radius_m + 0.06
     inside = (np.abs(candidates[:, 0]) <= table_half_m[0] - margin) & (np.abs(candidates[:, 1]) <= table_half_m[1] - margin)
     for xy in candidates[inside]:
@@ -496,6 +503,8 @@ async def _workflow(bus: Bus, services: _Services, seed: int, say: Callable[[str
     from telepick.robot.assets import asset_path, read_mesh
     from telepick.robot.cli import run_scan
 
+    from .sequence import part_centre
+
     report: dict[str, Any] = {"seed": seed, "detections": "truth" if truth else "detector", "objects": []}
     world = await bus.subscribe(keys.sim_world(bus.cell), World).next(timeout_s=20.0)
     bodies = [b for b in world.bodies if not b.static]
@@ -566,26 +575,38 @@ async def _workflow(bus: Bus, services: _Services, seed: int, say: Callable[[str
         extent = np.asarray(detection.bbox_max_m) - np.asarray(detection.bbox_min_m)
         radius = float(np.linalg.norm(extent[:2]) / 2)
         own = np.linalg.norm(occupied - truth[:2, 3], axis=1) > radius + 0.02
-        xy = choose_target(occupied[own], radius_m=radius, avoid_xy=[truth[:2, 3], *placed_xy], rng=rng)
-        if xy is None:
+        # A refused place (as an operator would) gets another target; the part stays held.
+        tried: list[np.ndarray] = []
+        place = None
+        place_compute_s = 0.0
+        for _ in range(PLACE_TARGETS):
+            xy = choose_target(occupied[own], radius_m=radius, avoid_xy=[truth[:2, 3], *placed_xy, *tried], rng=rng)
+            if xy is None:
+                break
+            tried.append(xy)
+            target = np.array([xy[0], xy[1], 0.40])
+            place = await _request(bus, keys.planner_place(bus.cell), PlaceRequest(stamp_nanos=time.time_ns(), target_in_world=target), 120.0, say)
+            place_compute_s += place.compute_time_s if place else 0.0
+            if place is None or place.state == "succeeded" or place.robot_time_s > 0:
+                break  # placed, or failed while moving: not a refusal to try elsewhere
+        entry["robot_time_s"] = round(pick.robot_time_s + (place.robot_time_s if place else 0.0), 2)
+        entry["compute_time_s"] = round(pick.compute_time_s + place_compute_s, 2)
+        if not tried:
             entry["error"] = "no free target on the table"
             continue
-        placed_xy.append(xy)
-        target = np.array([xy[0], xy[1], 0.40])
-        place = await _request(bus, keys.planner_place(bus.cell), PlaceRequest(stamp_nanos=time.time_ns(), target_in_world=target), 120.0, say)
-        entry["robot_time_s"] = round(pick.robot_time_s + (place.robot_time_s if place else 0.0), 2)
-        entry["compute_time_s"] = round(pick.compute_time_s + (place.compute_time_s if place else 0.0), 2)
         if place is None or place.state != "succeeded":
             entry["error"] = "place: " + (place.message if place else "no reply")
             continue
+        placed_xy.append(xy)
         entry["handling_time_s"] = round(time.perf_counter() - handling_start, 2)
         await asyncio.sleep(0.3)
         now = await bus.subscribe(keys.sim_world(bus.cell), World).next(timeout_s=5.0)
         lying = next(b for b in now.bodies if b.name == body.name)
-        # Where the object's centre lies vs where the planner meant to set it (both the centre of
-        # the part's bounding box: a near-symmetric part detected turned about is still well placed).
-        vertices, _ = read_mesh(asset_path(body.mesh))
-        centre = np.append((vertices.min(axis=0) + vertices.max(axis=0)) / 2, 1.0)
+        # Where the object's centre of mass lies vs where the planner meant to set it (the point a
+        # place puts on the target: a near-symmetric part detected turned about its near-symmetry
+        # still has its mass where the planner believes it, see sequence.part_centre).
+        vertices, triangles = read_mesh(asset_path(body.mesh))
+        centre = np.append(part_centre(vertices, vertices, triangles), 1.0)
         offset_m = (np.asarray(lying.world_from_body) @ centre)[:3] - (np.asarray(place.world_from_object) @ centre)[:3]
         error_mm = float(np.linalg.norm(offset_m) * 1000)
         entry["placed_error_mm"] = round(error_mm, 2)

@@ -38,7 +38,7 @@ from .ik import IkSolver
 from .plan import PlanningError, plan_motion
 from .timing import TimedPath, time_path
 
-__all__ = ["HeldObject", "PickPlan", "PlacePlan", "SequenceError", "SequenceSettings", "Sequencer", "Step"]
+__all__ = ["HeldObject", "PickPlan", "PlacePlan", "SequenceError", "SequenceSettings", "Sequencer", "Step", "part_centre"]
 
 
 class SequenceError(Exception):
@@ -96,15 +96,50 @@ class Step:
         return 0.0 if self.path is None else self.path.duration_s
 
 
+def part_centre(
+    points: np.ndarray, mesh_vertices: np.ndarray | None = None, mesh_triangles: np.ndarray | None = None
+) -> np.ndarray:
+    """A part's centre of mass (uniform density) in its own frame: the volume centroid of its
+    mesh when the mesh is closed, else the centroid of its surface points.
+
+    This is the point a place sets on the target. Not the bounding box's centre: a part that is
+    symmetric but for a small feature may be detected turned about its near-symmetry (the two
+    poses explain a scan almost equally), and such a turn moves the box's centre by twice the
+    axis' offset from it (10 mm for T-LESS part 25), while it maps the part's volume, and so its
+    centre of mass, almost onto itself.
+    """
+    if mesh_vertices is not None and mesh_triangles is not None and len(mesh_triangles):
+        vertices, triangles = np.asarray(mesh_vertices, dtype=float), np.asarray(mesh_triangles, dtype=np.int64)
+        edges = np.sort(triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+        _, uses = np.unique(edges, axis=0, return_counts=True)
+        if np.all(uses == 2):  # closed: every edge joins two triangles
+            a, b, c = vertices[triangles[:, 0]], vertices[triangles[:, 1]], vertices[triangles[:, 2]]
+            six_volumes = np.einsum("ij,ij->i", a, np.cross(b, c))  # of the tetrahedra to the origin
+            if abs(six_volumes.sum()) > 1e-12:
+                return ((a + b + c) * six_volumes[:, None]).sum(axis=0) / (4 * six_volumes.sum())
+    return np.asarray(points, dtype=float).mean(axis=0)
+
+
 @dataclass(frozen=True)
 class HeldObject:
-    """What the planner believes it holds: its shape and where it sits in the gripper."""
+    """What the planner believes it holds: its shape and where it sits in the gripper.
+
+    ``centre_in_object`` is the point a place sets on its target (:func:`part_centre`); None:
+    the centre of the shape's bounding box.
+    """
 
     instance_id: str
     vertices_in_object: np.ndarray
     tcp_from_object: np.ndarray
     world_from_object_at_pick: np.ndarray
     width_m: float
+    centre_in_object: np.ndarray | None = None
+
+    @property
+    def centre(self) -> np.ndarray:
+        if self.centre_in_object is not None:
+            return np.asarray(self.centre_in_object, dtype=float)
+        return (self.vertices_in_object.min(axis=0) + self.vertices_in_object.max(axis=0)) / 2
 
 
 @dataclass(frozen=True)
@@ -222,8 +257,10 @@ class Sequencer:
         world_from_object: np.ndarray,
         grasps: list[Grasp],
         vertices_in_object: np.ndarray,
+        centre_in_object: np.ndarray | None = None,
     ) -> PickPlan:
-        """Plan pre-grasp, approach, close and lift for an object at ``world_from_object``."""
+        """Plan pre-grasp, approach, close and lift for an object at ``world_from_object``
+        (``centre_in_object``: what a place will set on its target, see :class:`HeldObject`)."""
         started = time.perf_counter()
         s = self.settings
         q_now = np.asarray(q_now, dtype=float)
@@ -274,7 +311,10 @@ class Sequencer:
                     continue
                 transit_time = time.perf_counter() - plan_start
                 tcp_from_object = np.linalg.inv(feasible.world_from_tcp) @ world_from_object
-                held = HeldObject(instance_id, np.asarray(vertices_in_object), tcp_from_object, world_from_object, feasible.grasp.width_m)
+                held = HeldObject(
+                    instance_id, np.asarray(vertices_in_object), tcp_from_object, world_from_object,
+                    feasible.grasp.width_m, centre_in_object,
+                )  # fmt: skip
                 steps = [
                     Step("pre-grasp", self._time(transit, line=False), compute_time_s=transit_time),
                     Step("pre-shape", gripper_width_m=feasible.open_width_m),
@@ -395,9 +435,9 @@ class Sequencer:
         checker = self.checker
         vertices = held.vertices_in_object
         rotation = held.world_from_object_at_pick[:3, :3]
-        # The object's centre (of its bounding box) goes over the target, not its model's origin,
-        # which a mesh may put anywhere.
-        centre = (vertices.min(axis=0) + vertices.max(axis=0)) / 2
+        # The object's centre goes over the target, not its model's origin, which a mesh may put
+        # anywhere.
+        centre = held.centre
         footprint_radius = float(np.linalg.norm(((vertices - centre) @ rotation.T)[:, :2], axis=1).max())
         surface = self.cell.surface_height(target[:2], footprint_radius + 0.005)
         if surface > self.cell.table_height_m + 0.015:

@@ -59,7 +59,7 @@ from telepick.robot.kinematics import JOINT_NAMES, RobotModel, ur5e_limits
 from .collision import CellModel, StaticBox, default_boxes
 from .config import PlannerSettings
 from .grasps import Grasp, antipodal_grasps, grasps_from_message, grasps_to_message
-from .sequence import HeldObject, SequenceError, Sequencer, SequenceSettings, Step
+from .sequence import HeldObject, SequenceError, Sequencer, SequenceSettings, Step, part_centre
 
 __all__ = ["PlannerNode", "Settings", "run", "sequence_settings"]
 
@@ -184,12 +184,14 @@ class PlannerNode:
             raise PlannerError("no detections yet: scan and initialise first")
         return detections
 
-    async def _template_grasps(self, name: str) -> tuple[list[Grasp], np.ndarray]:
-        """The template's grasps and hull: from the cache, a computation under way, or now."""
+    async def _template_grasps(self, name: str) -> tuple[list[Grasp], np.ndarray, np.ndarray]:
+        """The template's grasps and hull (from the cache, a computation under way, or now) and
+        the centre a place sets on its target."""
         template = await self._first(keys.objectdb_object(self.cell_key, name), ObjectTemplate)
         if template is None:
             raise PlannerError(f"the object library has no template {name!r}")
-        return await self.prepare(template)
+        grasps, hull = await self.prepare(template)
+        return grasps, hull, part_centre(template.points, template.mesh_vertices, template.mesh_triangles)
 
     async def prepare(self, template: ObjectTemplate) -> tuple[list[Grasp], np.ndarray]:
         """Compute (once per name and version) a template's grasps and hull, in a worker thread.
@@ -361,12 +363,15 @@ class PlannerNode:
                     known = ", ".join(d.instance_id for d in detections.detections) or "none"
                     raise PlannerError(f"no detected instance {instance!r} (detected: {known})")
                 detection = found[0]
-                grasps, hull = await self._template_grasps(detection.name)
+                grasps, hull, centre = await self._template_grasps(detection.name)
                 pose = self.moved.get(instance, np.asarray(detection.world_from_object, dtype=float))
                 q_now = await self._state()
                 try:
                     plan = await asyncio.to_thread(
-                        lambda: sequencer.plan_pick(q_now, instance_id=instance, world_from_object=pose, grasps=grasps, vertices_in_object=hull)
+                        lambda: sequencer.plan_pick(
+                            q_now, instance_id=instance, world_from_object=pose, grasps=grasps,
+                            vertices_in_object=hull, centre_in_object=centre,
+                        )
                     )
                 except SequenceError:
                     self._dump("pick", instance, sequencer, q_now=q_now, world_from_object=pose, grasps=grasps, hull=hull)

@@ -10,7 +10,7 @@ from telepick.planner.collision import CellModel, CollisionChecker, default_boxe
 from telepick.planner.grasps import GripperGeometry, antipodal_grasps
 from telepick.planner.ik import IkSolver
 from telepick.planner.plan import PlanningError, plan_motion
-from telepick.planner.sequence import SequenceError, Sequencer
+from telepick.planner.sequence import SequenceError, Sequencer, part_centre
 from telepick.planner.timing import time_path
 from telepick.robot.kinematics import RobotModel, ur5e_limits
 from telepick.robot.scan import scan_waypoints
@@ -131,16 +131,16 @@ def test_an_unreachable_place_is_refused_with_a_clear_reason(model: RobotModel, 
         sequencer.plan_place(start, held, np.array([1.5, 0.0, 0.4]))
 
 
-def test_one_pick_and_place_in_the_twin(model: RobotModel, start: np.ndarray) -> None:
+def _pick_and_place(model: RobotModel, start: np.ndarray, world, body, believed: np.ndarray, target: np.ndarray):
+    """Plan and run, on the sim driver, a pick of ``body`` believed at ``believed`` and a place at
+    ``target``; returns the place plan and where the body lies afterwards."""
     from telepick.messages import Trajectory
     from telepick.messages.robot_sim import ExecuteState, GripperCommand
     from telepick.robot.kinematics import JOINT_NAMES
     from telepick.robot.sim import SimDriver
 
-    world = build_world(seed=5, object_count=3)
     driver = SimDriver(model=model, world=world, limits=ur5e_limits(), initial_positions_rad=start, epoch_nanos=0)
     sequencer = Sequencer(model, _cell_with_objects(world), ur5e_limits())
-    body = world.objects[-1]
     points, normals, _ = sample_surface(body.vertices, body.triangles, count=5000)
 
     def run(steps) -> None:
@@ -156,20 +156,44 @@ def test_one_pick_and_place_in_the_twin(model: RobotModel, start: np.ndarray) ->
                 while not gripper.done.is_set():
                     driver.advance(0.01)
 
-    pick = sequencer.plan_pick(driver.q, instance_id=body.name, world_from_object=body.world_from_body.copy(),
-                               grasps=antipodal_grasps(points, normals), vertices_in_object=body.hull_vertices)  # fmt: skip
+    pick = sequencer.plan_pick(driver.q, instance_id=body.name, world_from_object=believed,
+                               grasps=antipodal_grasps(points, normals), vertices_in_object=body.hull_vertices,
+                               centre_in_object=part_centre(points, body.vertices, body.triangles))  # fmt: skip
     run(pick.steps)
     assert world.holding == body.name
-    target = np.array([-0.25, 0.2, 0.4])
     place = sequencer.plan_place(driver.q, pick.held, target)
     run(place.steps)
     assert world.holding is None
-    lying = world.body(body.name).world_from_body
-    hull = np.asarray(body.hull_vertices)
-    centre = lying[:3, :3] @ ((hull.min(axis=0) + hull.max(axis=0)) / 2) + lying[:3, 3]
-    assert np.linalg.norm(centre[:2] - target[:2]) < 0.005  # the object's centre stands on the target
     expected = place.world_from_object[2, 3] - sequencer.settings.place_drop_m
+    return place, world.body(body.name).world_from_body, expected
+
+
+def test_one_pick_and_place_in_the_twin(model: RobotModel, start: np.ndarray) -> None:
+    world = build_world(seed=5, object_count=3)
+    body = world.objects[-1]
+    target = np.array([-0.25, 0.2, 0.4])
+    _, lying, expected = _pick_and_place(model, start, world, body, body.world_from_body.copy(), target)
+    centre = lying[:3, :3] @ part_centre(body.vertices, body.vertices, body.triangles) + lying[:3, 3]
+    assert np.linalg.norm(centre[:2] - target[:2]) < 0.005  # the object's centre stands on the target
     assert abs(lying[2, 3] - expected) < 0.005
+
+
+def test_a_part_picked_turned_about_its_near_symmetry_still_lands_on_the_target(model: RobotModel, start: np.ndarray) -> None:
+    """T-LESS part 25 is symmetric under a half turn about its vertical axis but for a small
+    feature; a detection may report it so turned. Its centre of mass (what a place sets on the
+    target) barely moves under that turn, while its bounding box's centre moves by ~9 mm."""
+    world = build_world(seed=1, object_count=1, object_names=["tless_obj_25"])
+    body = world.objects[0]
+    centre = part_centre(body.vertices, body.vertices, body.triangles)
+    turn = np.eye(4)
+    turn[:3, :3] = np.diag([-1.0, -1.0, 1.0])  # a half turn about the model's z through its centre of mass
+    turn[:3, 3] = centre - turn[:3, :3] @ centre
+    box_centre = (body.vertices.min(axis=0) + body.vertices.max(axis=0)) / 2
+    assert np.linalg.norm(turn[:3, :3] @ box_centre + turn[:3, 3] - box_centre) > 0.008  # the box's centre moves
+    target = np.array([0.2, 0.15, 0.4])
+    _, lying, _ = _pick_and_place(model, start, world, body, body.world_from_body @ turn, target)
+    lies_at = lying[:3, :3] @ centre + lying[:3, 3]
+    assert np.linalg.norm(lies_at[:2] - target[:2]) < 0.002  # (4.3 mm with the box centre on the target)
 
 
 def test_the_fast_collision_states_agree_with_the_exhaustive_check(model: RobotModel, world, start: np.ndarray) -> None:
@@ -232,3 +256,38 @@ def test_the_vectorised_ik_finds_every_solution_the_scalar_one_does(model: Robot
     far = np.eye(4)
     far[:3, 3] = [1.5, 0.0, 0.2]
     assert not ik.solve_batch(far[None], near=np.zeros(6))[1].any()
+
+
+def test_the_part_centre_is_the_centre_of_mass_of_a_closed_mesh_else_of_the_points() -> None:
+    import open3d as o3d
+
+    cone = o3d.geometry.TriangleMesh.create_cone(radius=0.02, height=0.06, resolution=40)
+    vertices, triangles = np.asarray(cone.vertices), np.asarray(cone.triangles)
+    centre = part_centre(vertices, vertices, triangles)
+    assert np.allclose(centre, [0.0, 0.0, 0.015], atol=1e-4)  # a solid cone's: a quarter up from its base
+    assert abs(vertices.mean(axis=0)[2] - 0.015) > 1e-3  # not its vertices' mean
+    points = np.random.default_rng(0).normal(size=(100, 3))
+    assert np.allclose(part_centre(points, vertices, triangles[:-1]), points.mean(axis=0))  # open: the points
+    assert np.allclose(part_centre(points), points.mean(axis=0))
+
+
+def test_demo_targets_are_free_and_reachable_with_the_tool_pointing_down(model: RobotModel, world) -> None:
+    from telepick.planner.demo import choose_target
+    from telepick.robot.kinematics import ur5e_limits
+
+    ik = IkSolver.for_tcp(model, ur5e_limits())
+    base_from_world = np.linalg.inv(world.world_from_base)
+    rng = np.random.default_rng(4)
+    occupied = rng.uniform([-0.5, -0.3], [0.5, 0.3], (40, 2))
+    for _ in range(40):
+        xy = choose_target(occupied, radius_m=0.04, avoid_xy=[], rng=rng)
+        assert xy is not None
+        assert np.min(np.linalg.norm(occupied - xy, axis=1)) > 0.07  # radius + clearance
+        down = np.eye(4)
+        down[:3, :3] = np.diag([1.0, -1.0, -1.0])
+        down[:3, 3] = [xy[0], xy[1], 0.55]  # the TCP above a part on the table
+        assert ik.solve_all(base_from_world @ down, near=np.zeros(6)), xy
+    inner = np.eye(4)
+    inner[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    inner[:3, 3] = [0.1, -0.074, 0.55]  # a target the demo once chose: inside the shoulder offset
+    assert not ik.solve_all(base_from_world @ inner, near=np.zeros(6))
