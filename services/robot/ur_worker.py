@@ -208,7 +208,10 @@ class _Worker:
         was_running = self.run is not None
         self.freeze()
         self.finish("stopped", reason)
-        if self.control is not None and self.fresh(state) and state.get("status_bits", 0) & 2:
+        # Only a fresh state that shows the program stopped spares the stop command: a stale
+        # one (the receive stream stalled) proves nothing about the arm, which may be moving.
+        program_stopped = self.fresh(state) and not state.get("status_bits", 0) & 2
+        if self.control is not None and not program_stopped:
             if was_running:
                 self.servo_stop()
             else:

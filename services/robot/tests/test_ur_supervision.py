@@ -137,3 +137,48 @@ def test_diagnose_names_the_most_fundamental_fault() -> None:
     assert diagnose(ControllerView(True, True, True, 0.01, 7, 3, False)) is Fault.PROTECTIVE_STOP
     assert diagnose(ControllerView(True, True, True, 0.01, 3, 1, False)) is Fault.POWER_OFF
     assert diagnose(ControllerView(True, True, True, 0.01, 7, 1, False)) is Fault.PROGRAM_STOPPED
+
+
+class _RecordingControl:
+    """Stands in for ur-rtde's RTDEControlInterface: records the commands the worker sends."""
+
+    def __init__(self) -> None:
+        self.calls: list[str] = []
+
+    def servoJ(self, *args: object) -> bool:  # noqa: N802 - ur-rtde's names
+        self.calls.append("servoJ")
+        return True
+
+    def servoStop(self, *args: object) -> bool:  # noqa: N802
+        self.calls.append("servoStop")
+        return True
+
+    def stopJ(self, *args: object) -> bool:  # noqa: N802
+        self.calls.append("stopJ")
+        return True
+
+
+@pytest.mark.parametrize(
+    ("state", "running", "expected"),
+    [
+        ({"receive": True, "age_s": 0.0, "q": [0.0] * 6, "status_bits": 2}, True, "servoStop"),
+        ({"receive": True, "age_s": 5.0, "q": [0.0] * 6, "status_bits": 2}, True, "servoStop"),  # stale
+        ({"receive": False}, False, "stopJ"),  # the receive stream is down: the arm may still move
+        ({"receive": True, "age_s": 0.0, "q": [0.0] * 6, "status_bits": 0}, False, None),  # program stopped
+    ],
+)
+def test_a_stop_is_sent_unless_a_fresh_state_shows_the_program_stopped(state: dict, running: bool, expected: str | None) -> None:
+    from multiprocessing import Pipe
+
+    from telepick.robot.ur_worker import WorkerConfig, _Worker
+
+    ours, theirs = Pipe()
+    worker = _Worker(theirs, WorkerConfig(host="127.0.0.1"))
+    worker.control = _RecordingControl()
+    if running:
+        worker.start(1, [0.0, 1.0], [[0.0] * 6, [0.1] * 6], [[0.0] * 6, [0.0] * 6])
+    worker.stop("operator", state)
+    stops = [c for c in worker.control.calls if c != "servoJ"]
+    assert stops == ([expected] if expected else [])
+    assert worker.run is None
+    ours.close()
