@@ -22,8 +22,8 @@ instead (no router, no ports: for tests; the robot's control loop then shares th
    table (chosen on the cell model), and check in ``sim/world`` where it really lies.
 
 The report (``--report``): per object ``name``, ``detect_error_mm``/``deg`` (detected vs true
-pose; null when not detected), ``picked``, ``placed_error_mm`` (where its centre of mass lies vs where
-the planner set it down), ``robot_time_s``, ``compute_time_s``, ``handling_time_s`` (pick request to the
+pose; null when not detected), ``picked``, ``placed_error_mm`` (how far its centre lies from the
+target point, across the table), ``robot_time_s``, ``compute_time_s``, ``handling_time_s`` (pick request to the
 object released at its target), plus totals.
 """
 
@@ -503,8 +503,6 @@ async def _workflow(bus: Bus, services: _Services, seed: int, say: Callable[[str
     from telepick.robot.assets import asset_path, read_mesh
     from telepick.robot.cli import run_scan
 
-    from .sequence import part_centre
-
     report: dict[str, Any] = {"seed": seed, "detections": "truth" if truth else "detector", "objects": []}
     world = await bus.subscribe(keys.sim_world(bus.cell), World).next(timeout_s=20.0)
     bodies = [b for b in world.bodies if not b.static]
@@ -602,12 +600,11 @@ async def _workflow(bus: Bus, services: _Services, seed: int, say: Callable[[str
         await asyncio.sleep(0.3)
         now = await bus.subscribe(keys.sim_world(bus.cell), World).next(timeout_s=5.0)
         lying = next(b for b in now.bodies if b.name == body.name)
-        # Where the object's centre of mass lies vs where the planner meant to set it (the point a
-        # place puts on the target: a near-symmetric part detected turned about its near-symmetry
-        # still has its mass where the planner believes it, see sequence.part_centre).
-        vertices, triangles = read_mesh(asset_path(body.mesh))
-        centre = np.append(part_centre(vertices, vertices, triangles), 1.0)
-        offset_m = (np.asarray(lying.world_from_body) @ centre)[:3] - (np.asarray(place.world_from_object) @ centre)[:3]
+        # Where the object's centre (of its bounding box: the shipped meshes' origin) lies on the
+        # table vs the target point.
+        vertices, _ = read_mesh(asset_path(body.mesh))
+        centre = np.append((vertices.min(axis=0) + vertices.max(axis=0)) / 2, 1.0)
+        offset_m = (np.asarray(lying.world_from_body) @ centre)[:2] - target[:2]
         error_mm = float(np.linalg.norm(offset_m) * 1000)
         entry["placed_error_mm"] = round(error_mm, 2)
         entry["placed_offset_mm"] = [round(float(v), 1) for v in offset_m * 1000]

@@ -38,7 +38,7 @@ from .ik import IkSolver
 from .plan import PlanningError, plan_motion
 from .timing import TimedPath, time_path
 
-__all__ = ["HeldObject", "PickPlan", "PlacePlan", "SequenceError", "SequenceSettings", "Sequencer", "Step", "part_centre"]
+__all__ = ["HeldObject", "PickPlan", "PlacePlan", "SequenceError", "SequenceSettings", "Sequencer", "Step", "place_centre"]
 
 
 class SequenceError(Exception):
@@ -96,35 +96,38 @@ class Step:
         return 0.0 if self.path is None else self.path.duration_s
 
 
-def part_centre(
-    points: np.ndarray, mesh_vertices: np.ndarray | None = None, mesh_triangles: np.ndarray | None = None
-) -> np.ndarray:
-    """A part's centre of mass (uniform density) in its own frame: the volume centroid of its
-    mesh when the mesh is closed, else the centroid of its surface points.
+def place_centre(points: np.ndarray, vertices: np.ndarray | None = None) -> np.ndarray:
+    """The point of a part that a place sets on its target, in the part's frame: the centre of
+    its bounding box (of ``vertices``, else of its surface ``points``), moved onto the axes of
+    the part's near-symmetric turns (for each turn in order: halfway to its image).
 
-    This is the point a place sets on the target. Not the bounding box's centre: a part that is
-    symmetric but for a small feature may be detected turned about its near-symmetry (the two
-    poses explain a scan almost equally), and such a turn moves the box's centre by twice the
-    axis' offset from it (10 mm for T-LESS part 25), while it maps the part's volume, and so its
-    centre of mass, almost onto itself.
+    Why: a part that is symmetric but for a small feature may be detected turned about that
+    near-symmetry (the two poses explain a scan almost equally well). Such a turn about an axis
+    off the box's centre moves that centre (by 8 mm for T-LESS part 25), but not the points on
+    its axis, so a place of a point on the axis lands within a few millimetres of the target
+    whichever of the twins was detected. A part without near-symmetries (or with true ones
+    about its centre) keeps its box's centre.
     """
-    if mesh_vertices is not None and mesh_triangles is not None and len(mesh_triangles):
-        vertices, triangles = np.asarray(mesh_vertices, dtype=float), np.asarray(mesh_triangles, dtype=np.int64)
-        edges = np.sort(triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-        _, uses = np.unique(edges, axis=0, return_counts=True)
-        if np.all(uses == 2):  # closed: every edge joins two triangles
-            a, b, c = vertices[triangles[:, 0]], vertices[triangles[:, 1]], vertices[triangles[:, 2]]
-            six_volumes = np.einsum("ij,ij->i", a, np.cross(b, c))  # of the tetrahedra to the origin
-            if abs(six_volumes.sum()) > 1e-12:
-                return ((a + b + c) * six_volumes[:, None]).sum(axis=0) / (4 * six_volumes.sum())
-    return np.asarray(points, dtype=float).mean(axis=0)
+    from scipy.spatial import cKDTree
+
+    from telepick.detector.config import DetectionConfig
+    from telepick.detector.detector import near_symmetries
+
+    points = np.asarray(points, dtype=float)
+    shape = points if vertices is None else np.asarray(vertices, dtype=float)
+    centre = (shape.min(axis=0) + shape.max(axis=0)) / 2
+    config = DetectionConfig()  # the turns the detector itself tries as alternatives
+    turns = near_symmetries(points, cKDTree(points), config.alternative_factor, config.max_alternatives)
+    for turn in turns:  # halfway to its image: onto the half turn's axis (near it for others)
+        centre = (centre + turn[:3, :3] @ centre + turn[:3, 3]) / 2
+    return centre
 
 
 @dataclass(frozen=True)
 class HeldObject:
     """What the planner believes it holds: its shape and where it sits in the gripper.
 
-    ``centre_in_object`` is the point a place sets on its target (:func:`part_centre`); None:
+    ``centre_in_object`` is the point a place sets on its target (:func:`place_centre`); None:
     the centre of the shape's bounding box.
     """
 

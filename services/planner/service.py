@@ -59,7 +59,7 @@ from telepick.robot.kinematics import JOINT_NAMES, RobotModel, ur5e_limits
 from .collision import CellModel, StaticBox, default_boxes
 from .config import PlannerSettings
 from .grasps import Grasp, antipodal_grasps, grasps_from_message, grasps_to_message
-from .sequence import HeldObject, SequenceError, Sequencer, SequenceSettings, Step, part_centre
+from .sequence import HeldObject, SequenceError, Sequencer, SequenceSettings, Step, place_centre
 
 __all__ = ["PlannerNode", "Settings", "run", "sequence_settings"]
 
@@ -115,6 +115,7 @@ class PlannerNode:
     model: RobotModel = field(default_factory=RobotModel)
     grasps: dict[tuple[str, int], list[Grasp]] = field(default_factory=dict)
     grasp_jobs: dict[tuple[str, int], asyncio.Future] = field(default_factory=dict)
+    place_centres: dict[tuple[str, int], np.ndarray] = field(default_factory=dict)  # see sequence.place_centre
     held: HeldObject | None = None
     sequencer: Sequencer | None = None
     model_stamp_nanos: int = -1
@@ -191,7 +192,10 @@ class PlannerNode:
         if template is None:
             raise PlannerError(f"the object library has no template {name!r}")
         grasps, hull = await self.prepare(template)
-        return grasps, hull, part_centre(template.points, template.mesh_vertices, template.mesh_triangles)
+        key = (template.name, template.version)
+        if key not in self.place_centres:
+            self.place_centres[key] = await asyncio.to_thread(place_centre, template.points, template.mesh_vertices)
+        return grasps, hull, self.place_centres[key]
 
     async def prepare(self, template: ObjectTemplate) -> tuple[list[Grasp], np.ndarray]:
         """Compute (once per name and version) a template's grasps and hull, in a worker thread.

@@ -10,7 +10,7 @@ from telepick.planner.collision import CellModel, CollisionChecker, default_boxe
 from telepick.planner.grasps import GripperGeometry, antipodal_grasps
 from telepick.planner.ik import IkSolver
 from telepick.planner.plan import PlanningError, plan_motion
-from telepick.planner.sequence import SequenceError, Sequencer, part_centre
+from telepick.planner.sequence import SequenceError, Sequencer, place_centre
 from telepick.planner.timing import time_path
 from telepick.robot.kinematics import RobotModel, ur5e_limits
 from telepick.robot.scan import scan_waypoints
@@ -158,7 +158,7 @@ def _pick_and_place(model: RobotModel, start: np.ndarray, world, body, believed:
 
     pick = sequencer.plan_pick(driver.q, instance_id=body.name, world_from_object=believed,
                                grasps=antipodal_grasps(points, normals), vertices_in_object=body.hull_vertices,
-                               centre_in_object=part_centre(points, body.vertices, body.triangles))  # fmt: skip
+                               centre_in_object=place_centre(points, body.vertices))  # fmt: skip
     run(pick.steps)
     assert world.holding == body.name
     place = sequencer.plan_place(driver.q, pick.held, target)
@@ -173,27 +173,30 @@ def test_one_pick_and_place_in_the_twin(model: RobotModel, start: np.ndarray) ->
     body = world.objects[-1]
     target = np.array([-0.25, 0.2, 0.4])
     _, lying, expected = _pick_and_place(model, start, world, body, body.world_from_body.copy(), target)
-    centre = lying[:3, :3] @ part_centre(body.vertices, body.vertices, body.triangles) + lying[:3, 3]
+    box_centre = (body.vertices.min(axis=0) + body.vertices.max(axis=0)) / 2
+    centre = lying[:3, :3] @ box_centre + lying[:3, 3]
     assert np.linalg.norm(centre[:2] - target[:2]) < 0.005  # the object's centre stands on the target
     assert abs(lying[2, 3] - expected) < 0.005
 
 
 def test_a_part_picked_turned_about_its_near_symmetry_still_lands_on_the_target(model: RobotModel, start: np.ndarray) -> None:
-    """T-LESS part 25 is symmetric under a half turn about its vertical axis but for a small
-    feature; a detection may report it so turned. Its centre of mass (what a place sets on the
-    target) barely moves under that turn, while its bounding box's centre moves by ~9 mm."""
+    """T-LESS part 25 is symmetric under a half turn about a vertical axis 4 mm off its box's
+    centre, but for a small feature; a detection may report it so turned. With its box's centre
+    set on the target that centre would land 8 mm off; :func:`place_centre` keeps it near."""
+    from scipy.spatial import cKDTree
+
+    from telepick.detector.detector import near_symmetries
+
     world = build_world(seed=1, object_count=1, object_names=["tless_obj_25"])
     body = world.objects[0]
-    centre = part_centre(body.vertices, body.vertices, body.triangles)
-    turn = np.eye(4)
-    turn[:3, :3] = np.diag([-1.0, -1.0, 1.0])  # a half turn about the model's z through its centre of mass
-    turn[:3, 3] = centre - turn[:3, :3] @ centre
+    points, _, _ = sample_surface(body.vertices, body.triangles, count=5000)
+    turn = near_symmetries(points, cKDTree(points), 0.05, 1)[0]
     box_centre = (body.vertices.min(axis=0) + body.vertices.max(axis=0)) / 2
-    assert np.linalg.norm(turn[:3, :3] @ box_centre + turn[:3, 3] - box_centre) > 0.008  # the box's centre moves
+    assert np.linalg.norm(turn[:3, :3] @ box_centre + turn[:3, 3] - box_centre) > 0.007  # the twin moves it
     target = np.array([0.2, 0.15, 0.4])
     _, lying, _ = _pick_and_place(model, start, world, body, body.world_from_body @ turn, target)
-    lies_at = lying[:3, :3] @ centre + lying[:3, 3]
-    assert np.linalg.norm(lies_at[:2] - target[:2]) < 0.002  # (4.3 mm with the box centre on the target)
+    lies_at = lying[:3, :3] @ box_centre + lying[:3, 3]
+    assert np.linalg.norm(lies_at[:2] - target[:2]) < 0.005  # 7.9 mm with the box centre set on the target
 
 
 def test_the_fast_collision_states_agree_with_the_exhaustive_check(model: RobotModel, world, start: np.ndarray) -> None:
@@ -258,17 +261,29 @@ def test_the_vectorised_ik_finds_every_solution_the_scalar_one_does(model: Robot
     assert not ik.solve_batch(far[None], near=np.zeros(6))[1].any()
 
 
-def test_the_part_centre_is_the_centre_of_mass_of_a_closed_mesh_else_of_the_points() -> None:
+def test_the_place_centre_is_the_box_centre_unless_a_near_symmetry_moves_it() -> None:
     import open3d as o3d
 
-    cone = o3d.geometry.TriangleMesh.create_cone(radius=0.02, height=0.06, resolution=40)
-    vertices, triangles = np.asarray(cone.vertices), np.asarray(cone.triangles)
-    centre = part_centre(vertices, vertices, triangles)
-    assert np.allclose(centre, [0.0, 0.0, 0.015], atol=1e-4)  # a solid cone's: a quarter up from its base
-    assert abs(vertices.mean(axis=0)[2] - 0.015) > 1e-3  # not its vertices' mean
-    points = np.random.default_rng(0).normal(size=(100, 3))
-    assert np.allclose(part_centre(points, vertices, triangles[:-1]), points.mean(axis=0))  # open: the points
-    assert np.allclose(part_centre(points), points.mean(axis=0))
+    def part(*boxes: tuple[tuple[float, float, float], tuple[float, float, float]]) -> tuple[np.ndarray, np.ndarray]:
+        mesh = o3d.geometry.TriangleMesh()
+        for size, at in boxes:
+            mesh += o3d.geometry.TriangleMesh.create_box(*size).translate(at)
+        vertices, triangles = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+        return sample_surface(vertices, triangles, count=20000)[0], vertices
+
+    body = ((0.06, 0.04, 0.04), (-0.03, -0.02, -0.02))  # centred on the origin
+    points, vertices = part(body)
+    assert np.allclose(place_centre(points, vertices), 0.0, atol=3e-4)  # symmetric about its centre
+    # A small nub at one end: the box's centre moves 2.5 mm towards it; a half turn about z (through
+    # the body) is a near-symmetry that moves it back by 5 mm: the place centre lies on its axis.
+    points, vertices = part(body, ((0.005, 0.01, 0.01), (0.03, -0.005, -0.005)))
+    box_centre = (vertices.min(axis=0) + vertices.max(axis=0)) / 2
+    centre = place_centre(points, vertices)
+    assert abs(box_centre[0] - 0.0025) < 1e-6 and -0.0005 < centre[0] < 0.0020
+    # An L: no near-symmetry, the box's centre stays.
+    points, vertices = part(((0.08, 0.02, 0.02), (0.0, 0.0, 0.0)), ((0.02, 0.03, 0.02), (0.0, 0.02, 0.0)))
+    box_centre = (vertices.min(axis=0) + vertices.max(axis=0)) / 2
+    assert np.allclose(place_centre(points, vertices), box_centre, atol=1e-6)
 
 
 def test_demo_targets_are_free_and_reachable_with_the_tool_pointing_down(model: RobotModel, world) -> None:

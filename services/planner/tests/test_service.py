@@ -29,7 +29,7 @@ from telepick.objectdb.store import ObjectStore
 from telepick.planner import service as planner_service
 from telepick.planner.config import PlannerSettings
 from telepick.planner.demo import _truth_detections
-from telepick.planner.sequence import part_centre
+from telepick.planner.sequence import place_centre
 from telepick.robot.kinematics import JOINT_NAMES, RobotModel
 from telepick.robot.scan import scan_waypoints
 from telepick.robot.world import build_world
@@ -150,8 +150,9 @@ async def _scenario(database: Path) -> dict:
         bus.publish(keys.objectdb_change(cell), ObjectChange(stamp_nanos=0, name=template.name, change="put", version=1))
     target = world.objects[-1]
     target_id = next(d.instance_id for d in detections.detections if np.allclose(d.world_from_object, target.world_from_body))
-    out: dict = {"robot": robot, "store": store, "picked_template": _template(target).name,
-                 "picked_centre": part_centre(target.vertices, target.vertices, target.triangles)}  # fmt: skip
+    picked = templates[_template(target).name]
+    out: dict = {"robot": robot, "store": store, "picked_template": picked.name,
+                 "picked_centre": place_centre(picked.points, picked.mesh_vertices)}  # fmt: skip
     try:
         out["far"] = await _collect(bus, keys.planner_pick(cell), PickRequest(stamp_nanos=0, instance_id="far#1"))
         out["executed_before_pick"] = len(robot.trajectories)
@@ -205,7 +206,7 @@ def test_a_place_out_of_reach_is_refused_and_a_free_one_is_done(scenario: dict) 
     assert replies[-1].state == "succeeded", replies[-1].message
     assert [r.step for r in replies if r.state == "step_done"] == ["transport", "place", "open", "retreat"]
     resting = np.asarray(replies[-1].world_from_object)
-    centre = resting[:3, :3] @ scenario["picked_centre"] + resting[:3, 3]  # its centre of mass
+    centre = resting[:3, :3] @ scenario["picked_centre"] + resting[:3, 3]  # the point set on the target
     assert np.linalg.norm(centre[:2] - [-0.25, 0.2]) < 1e-6
 
 
