@@ -10,17 +10,7 @@ from telepick.capture.render import TwinRenderer, depth_sigma_m, hand_eye, shade
 from telepick.capture.source import SimCamera
 from telepick.robot.kinematics import RobotModel
 from telepick.robot.scan import scan_waypoints
-from telepick.robot.world import CellWorld, build_world
-
-
-@pytest.fixture(scope="module")
-def model() -> RobotModel:
-    return RobotModel()
-
-
-@pytest.fixture(scope="module")
-def world() -> CellWorld:
-    return build_world(seed=3, object_count=5)
+from telepick.robot.world import CellWorld
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,6 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
-import pytest
 
 from telepick.capture.config import SimCameraSettings
 from telepick.capture.render import (
@@ -20,19 +19,8 @@ from telepick.capture.render import (
     shade,
     stereo_depth,
 )
-from telepick.robot.kinematics import RobotModel
 from telepick.robot.scan import HOME_POSITIONS_RAD, look_at, scan_waypoints
 from telepick.robot.world import CellWorld, box_mesh, build_world, rotation_z
-
-
-@pytest.fixture(scope="module")
-def model() -> RobotModel:
-    return RobotModel()
-
-
-@pytest.fixture(scope="module")
-def world() -> CellWorld:
-    return build_world(seed=3, object_count=5)
 
 
 def _camera() -> SimCameraSettings:
