@@ -1,9 +1,18 @@
 """The bus: typed publish/subscribe, queries and liveliness over Zenoh, for asyncio.
 
 zenoh-python's API is callbacks and channels (its asyncio API was dropped upstream), so this is
-the one place that bridges to asyncio: a Zenoh callback hands each sample to the event loop with
-``loop.call_soon_threadsafe`` and a bounded :class:`Subscription` queue keeps it, with the policy
-of the stream's :mod:`~telepick.qos` class (sensor streams keep the newest, commands keep all).
+the one place that bridges to asyncio. A subscriber's callback runs in the Python thread that
+zenoh-python gives it and pushes each sample into a bounded :class:`Subscription` queue, which
+applies the policy of the stream's :mod:`~telepick.qos` class right there (sensor streams keep
+the newest, commands keep all) and wakes the event loop (``call_soon_threadsafe``) only when a
+consumer is waiting for it. Decoding and validation happen when the consumer takes an item, in
+the loop; a large payload queued behind others stays in Zenoh's buffer until then, so a frame
+that a keep-newest queue pushes out is never even copied.
+
+Where a typed 1.5 MB frame spends more than raw bytes do (``telepick bench bus``): encoding
+copies the arrays into one payload buffer, which zenoh-python then copies again into its own (as
+it does raw bytes); decode and validation; one wake-up of the loop per hop. Run between megabyte
+copies, with cold caches, these Python steps take 3-4x what a micro-benchmark says.
 
 Services only ever see::
 
@@ -23,7 +32,7 @@ import logging
 import threading
 import time
 from collections import deque
-from collections.abc import AsyncIterator, Awaitable, Callable, Iterable
+from collections.abc import AsyncIterator, Awaitable, Callable, Coroutine, Iterable
 from dataclasses import dataclass, field
 from typing import Any, Generic, Protocol, TypeVar
 
@@ -91,8 +100,24 @@ Reply = Message | tuple[str, Message]
 Handler = Callable[[Request], Awaitable[Reply | None] | AsyncIterator[Reply]]
 
 
+_EMPTY: Any = object()
+_END: Any = object()
+
+
+def _expire(waiter: asyncio.Future[None]) -> None:
+    if not waiter.done():
+        waiter.set_exception(TimeoutError())
+
+
 class Subscription(Generic[T]):
-    """A bounded receive queue fed from Zenoh's threads, read with ``async for``.
+    """A bounded receive queue fed from any thread, read with ``async for`` in the event loop.
+
+    Producers (a Zenoh thread, or the loop itself) call :meth:`push`, which applies the queue
+    policy on the spot, so the queue stays bounded however busy the consumer is. The loop is
+    woken only when a consumer is actually waiting, once per batch: a busy consumer finds what
+    arrived meanwhile on its next read without a wake-up of its own. Items are converted
+    (decode, validation) only when the consumer takes them, so an item pushed out of a full
+    keep-newest queue is never decoded.
 
     Undecodable payloads are counted in ``rejected``, logged with their reason and skipped;
     items pushed out of a full queue are counted in ``dropped``.
@@ -110,86 +135,138 @@ class Subscription(Generic[T]):
         self.dropped = 0
         self.rejected = 0
         self._qos = qos
+        self._keep_newest = qos.queue is QueuePolicy.KEEP_NEWEST
+        self._depth = qos.depth
         self._convert = convert
         self._on_close = on_close
         self._items: deque[Any] = deque()
-        self._ready = asyncio.Event()
+        # Guards the queue, the flags and the waiters: push() runs in other threads.
+        self._lock = threading.Lock()
+        self._waiters: list[asyncio.Future[None]] = []
+        self._wake_pending = False
+        self._lost_unlogged = 0  # keep-all overflows, logged by the consumer (not in Zenoh's thread)
         self._loop = asyncio.get_running_loop()
-        self._closed = False
-        # Items from other threads wait here; one loop wake-up drains all that arrived meanwhile
-        # (deque appends are atomic, so no lock is needed).
-        self._inbox: deque[Any] = deque()
-        self._wakeup_pending = False
+        self._loop_thread = threading.get_ident()
+        self._ended = False  # no more items will come; iteration stops once the queue is empty
+        self._closed = False  # the consumer closed it: nothing more is kept
 
-    # Called from any thread.
-    def push_threadsafe(self, item: Any) -> None:
-        if self._closed:
-            return
-        self._inbox.append(item)
-        if not self._wakeup_pending:
-            self._wakeup_pending = True
-            with contextlib.suppress(RuntimeError):  # the loop is closing
-                self._loop.call_soon_threadsafe(self._drain_inbox)
+    @property
+    def idle(self) -> bool:
+        """Nothing is queued: the consumer keeps up (a hint; any thread may read it)."""
+        return not self._items
 
-    def _drain_inbox(self) -> None:
-        self._wakeup_pending = False
-        while self._inbox:
-            self.push(self._inbox.popleft())
+    @property
+    def done(self) -> bool:
+        """Closed, or ended (a finished query): no further items will be queued."""
+        return self._closed or self._ended
 
-    # Called in the loop's thread.
     def push(self, item: Any) -> None:
-        if self._closed:
-            return
-        self.received += 1
-        if len(self._items) >= self._qos.depth:
-            self.dropped += 1
-            if self._qos.queue is QueuePolicy.KEEP_NEWEST:
-                self._items.popleft()
-            else:
-                log.error("receive queue of %s is full (%d): sample lost", self.key, self._qos.depth)
+        """Queue an item (any thread), with the stream's policy when the queue is full."""
+        with self._lock:
+            if self._closed or self._ended:
                 return
-        self._items.append(item)
-        self._ready.set()
+            self.received += 1
+            if len(self._items) >= self._depth:
+                self.dropped += 1
+                if not self._keep_newest:
+                    self._lost_unlogged += 1
+                    return
+                self._items.popleft()
+            self._items.append(item)
+            if not self._waiters or self._wake_pending:
+                return
+            self._wake_pending = True
+        self._schedule_wake()
+
+    def _schedule_wake(self) -> None:
+        if threading.get_ident() == self._loop_thread:
+            self._wake()
+        else:
+            with contextlib.suppress(RuntimeError):  # the loop is closing
+                self._loop.call_soon_threadsafe(self._wake)
+
+    def _wake(self) -> None:
+        with self._lock:
+            self._wake_pending = False
+            waiters, self._waiters = self._waiters, []
+        for waiter in waiters:
+            if not waiter.done():
+                waiter.set_result(None)
 
     def end(self) -> None:
         """No more items will come (any thread); iteration stops once the queue is empty."""
-        with contextlib.suppress(RuntimeError):
-            self._loop.call_soon_threadsafe(self._end)
-
-    def _end(self) -> None:
-        self._drain_inbox()
-        self._closed = True
-        self._ready.set()
+        with self._lock:
+            self._ended = True
+            if not self._waiters or self._wake_pending:
+                return
+            self._wake_pending = True
+        self._schedule_wake()
 
     def close(self) -> None:
         """Stop receiving (undeclares the underlying subscriber)."""
-        if not self._closed:
+        with self._lock:
+            if self._closed:
+                return
             self._closed = True
             self._items.clear()
-            self._ready.set()
-            if self._on_close:
-                self._on_close()
+            self._wake_pending = True
+        self._schedule_wake()
+        if self._on_close:
+            self._on_close()
 
     def __aiter__(self) -> Subscription[T]:
         return self
 
-    async def __anext__(self) -> T:
+    async def __anext__(self, deadline: float | None = None) -> T:
+        """The next converted item; waits (until ``deadline``, loop time) only if none is queued.
+
+        The wait is one future that push() resolves, with a timer for the deadline: no task per
+        call (asyncio.wait_for would wrap each call in a task of its own).
+        """
         while True:
-            while not self._items:
-                if self._closed:
-                    raise StopAsyncIteration
-                self._ready.clear()
-                await self._ready.wait()
-            item = self._items.popleft()
+            with self._lock:
+                if self._items:
+                    item = self._items.popleft()
+                elif self._ended or self._closed:
+                    item = _END
+                else:
+                    item = _EMPTY
+                    waiter = self._loop.create_future()
+                    self._waiters.append(waiter)
+                lost = self._lost_unlogged
+                if lost:
+                    self._lost_unlogged = 0
+            if lost:
+                log.error("receive queue of %s is full (%d): %d sample(s) lost", self.key, self._depth, lost)
+            if item is _END:
+                raise StopAsyncIteration
+            if item is _EMPTY:
+                await self._wait(waiter, deadline)
+                continue
             try:
                 return self._convert(item)
             except DecodeError as error:
                 self.rejected += 1
                 log.warning("dropped a payload on %s: %s", getattr(item, "key", self.key), error)
 
-    async def next(self, timeout_s: float | None = None) -> T:
-        """The next item, or TimeoutError."""
-        return await asyncio.wait_for(self.__anext__(), timeout_s)
+    def next(self, timeout_s: float | None = None) -> Coroutine[Any, Any, T]:
+        """The next item (await it), or TimeoutError once ``timeout_s`` has passed."""
+        return self.__anext__(None if timeout_s is None else self._loop.time() + timeout_s)
+
+    async def _wait(self, waiter: asyncio.Future[None], deadline: float | None) -> None:
+        timer = None
+        try:
+            if deadline is not None:
+                if deadline <= self._loop.time():
+                    raise TimeoutError
+                timer = self._loop.call_at(deadline, _expire, waiter)
+            await waiter
+        finally:
+            if timer is not None:
+                timer.cancel()
+            with self._lock:
+                if waiter in self._waiters:
+                    self._waiters.remove(waiter)
 
     def __enter__(self) -> Subscription[T]:
         return self
@@ -262,7 +339,7 @@ class _Counters:
         self.query_errors = 0
 
     def track(self, sub: Subscription[Any]) -> None:
-        self._subscriptions = [s for s in self._subscriptions if not s._closed]
+        self._subscriptions = [s for s in self._subscriptions if not s.done]
         self._subscriptions.append(sub)
 
     def snapshot(self) -> dict[str, int]:
@@ -302,6 +379,42 @@ class _BufferPool:
                 free.append(buffer)
 
 
+# Payloads smaller than this are always copied out in Zenoh's callback: cheap, and it frees the
+# Zenoh receive batch they point into. Larger ones, which Zenoh reassembles into a buffer of their
+# own, are copied out there only while the consumer keeps up (see _PendingSample).
+_COPY_AT_ONCE = 64 * 1024
+
+
+class _PendingSample:
+    """A large Zenoh sample queued behind others, its payload still in Zenoh's buffer.
+
+    With nothing queued the callback copies a payload out at once: the consumer will take it
+    next, and the copy then overlaps whatever the consumer is doing (a blocking put, say), which
+    is what keeps a round trip short. Behind a backlog the copy waits for the consumer, in its
+    own thread: a frame pushed out of a full keep-newest queue is then never copied at all.
+    (Should Zenoh deliver a payload in shared memory, a queued sample holds that buffer until
+    it is taken.)
+    """
+
+    __slots__ = ("received_nanos", "sample")
+
+    def __init__(self, sample: Any, received_nanos: int) -> None:
+        self.sample = sample
+        self.received_nanos = received_nanos
+
+    @property
+    def key(self) -> str:
+        return str(self.sample.key_expr)
+
+    def raw(self) -> RawSample:
+        s = self.sample
+        return RawSample(str(s.key_expr), s.payload.to_bytes(), str(s.encoding), self.received_nanos)
+
+
+def _raw_sample(item: RawSample | _PendingSample) -> RawSample:
+    return item if isinstance(item, RawSample) else item.raw()
+
+
 class ZenohBus:
     """The bus over a real Zenoh session (client of a router by default)."""
 
@@ -338,10 +451,11 @@ class ZenohBus:
             enc = self._encodings[name] = self._zenoh.Encoding(name)
         return enc
 
-    def _publisher(self, key: str, qos: Qos) -> Any:
+    def _publisher(self, key: str, qos: Qos | None) -> Any:
         pub = self._publishers.get(key)
         if pub is None:
             z = self._zenoh
+            qos = qos or qos_for_key(key)
             pub = self._publishers[key] = self.session.declare_publisher(
                 key,
                 congestion_control=z.CongestionControl.BLOCK if qos.block_when_congested else z.CongestionControl.DROP,
@@ -360,15 +474,16 @@ class ZenohBus:
         """Publish bytes as they are, with an encoding string (replay, bridges).
 
         A bytearray payload is recycled for later encodes: the put has copied it into Zenoh's
-        buffers by the time it returns.
+        buffers by the time it returns. The publisher of a key is declared on its first use,
+        with ``qos`` or the stream's QoS.
         """
-        self._publisher(key, qos or qos_for_key(key)).put(payload, encoding=self._encoding(encoding))
+        self._publisher(key, qos).put(payload, encoding=self._encoding(encoding))
         if isinstance(payload, bytearray):
             self._pool.give_back(payload)
 
     def publish_raw_prepare(self, key: str, *, qos: Qos | None = None) -> None:
         """Declare the publisher of ``key`` now, so that its first put is not the slow one."""
-        self._publisher(key, qos or qos_for_key(key))
+        self._publisher(key, qos)
 
     def wait_for_matching(self, keys: Iterable[str], *, timeout_s: float) -> bool:
         """Wait until every declared publisher of ``keys`` has a subscriber (True) or time out."""
@@ -381,14 +496,23 @@ class ZenohBus:
         return not pending
 
     # -- subscribe -------------------------------------------------------------------------
-    def _declare(self, key: str, qos: Qos, convert: Callable[[Any], T]) -> Subscription[T]:
+    def _declare(self, key: str, qos: Qos, convert: Callable[[RawSample], T]) -> Subscription[T]:
         holder: list[Any] = []
-        sub: Subscription[T] = Subscription(key, qos, convert, on_close=lambda: holder and holder[0].undeclare())
+        sub: Subscription[T] = Subscription(
+            key, qos, lambda item: convert(_raw_sample(item)), on_close=lambda: holder and holder[0].undeclare()
+        )
+        push, now = sub.push, time.time_ns
 
+        # Runs in the Python thread that zenoh-python starts for each callback subscriber. (A
+        # callback on Zenoh's own network thread, indirect=False, would create and destroy a
+        # Python thread state per sample: measured at 3x the CPU of this for small messages,
+        # and it would stall the session's network thread whenever the loop holds the GIL.)
         def on_sample(sample: Any) -> None:
-            sub.push_threadsafe(
-                RawSample(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), time.time_ns())
-            )
+            payload = sample.payload
+            if len(payload) < _COPY_AT_ONCE or sub.idle:
+                push(RawSample(str(sample.key_expr), payload.to_bytes(), str(sample.encoding), now()))
+            else:
+                push(_PendingSample(sample, now()))
 
         holder.append(self.session.declare_subscriber(key, on_sample))
         self._counters.track(sub)
@@ -415,9 +539,9 @@ class ZenohBus:
         def on_reply(reply: Any) -> None:
             if reply.ok is not None:
                 s = reply.ok
-                sub.push_threadsafe(RawSample(str(s.key_expr), s.payload.to_bytes(), str(s.encoding), time.time_ns()))
+                sub.push(RawSample(str(s.key_expr), s.payload.to_bytes(), str(s.encoding), time.time_ns()))
             else:
-                sub.push_threadsafe(QueryError(f"{selector}: {reply.err.payload.to_string()}"))
+                sub.push(QueryError(f"{selector}: {reply.err.payload.to_string()}"))
 
         # No consolidation: a served handler may stream several replies (progress) on one key.
         kwargs: dict[str, Any] = {"timeout": timeout_s, "target": z.QueryTarget.ALL, "consolidation": z.ConsolidationMode.NONE}
@@ -489,7 +613,7 @@ class ZenohBus:
                 if is_alive == (key in alive):
                     return
                 (alive.add if is_alive else alive.discard)(key)
-            sub.push_threadsafe(LivelinessChange(key, is_alive))
+            sub.push(LivelinessChange(key, is_alive))
 
         holder.append(self.session.liveliness().declare_subscriber(key, on_change, history=True))
         return sub
@@ -611,7 +735,7 @@ class InMemoryBus:
             except TimeoutError:
                 pass
             finally:
-                sub._end()
+                sub.end()
 
         self._served.spawn(run())
         return sub

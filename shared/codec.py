@@ -8,6 +8,7 @@ so that a receiver (or a recording) knows which model a payload is without decod
 from __future__ import annotations
 
 import struct
+import threading
 from collections.abc import Callable
 from typing import Any, TypeVar
 
@@ -66,7 +67,6 @@ def schema_of_encoding(encoding: str) -> str | None:
 # Binaries at least this large are not copied through msgpack's buffers: encoding joins them
 # into the payload with one copy, decoding hands out views of the received bytes.
 _LARGE_BIN = 16 * 1024
-_packer = msgpack.Packer(use_bin_type=True)
 
 
 def _has_arrays(model: type[Message]) -> bool:
@@ -85,21 +85,56 @@ def _bin_header(size: int) -> bytes:
     return b"\xc6" + size.to_bytes(4, "big")
 
 
-def _chunks(value: Any, out: list[Any]) -> None:
-    if isinstance(value, dict):
-        out.append(_packer.pack_map_header(len(value)))
-        for k, v in value.items():
-            out.append(_packer.pack(k))
-            _chunks(v, out)
-    elif isinstance(value, list | tuple):
-        out.append(_packer.pack_array_header(len(value)))
-        for v in value:
-            _chunks(v, out)
-    elif isinstance(value, memoryview | bytearray) and len(value) >= _LARGE_BIN:
-        out.append(_bin_header(len(value)))
-        out.append(value)
-    else:
-        out.append(_packer.pack(bytes(value) if isinstance(value, memoryview | bytearray) else value))
+_CONTAINERS = (dict, list, tuple, memoryview, bytearray)
+_local = threading.local()
+
+
+def _packer() -> msgpack.Packer:
+    """This thread's Packer, kept: a Packer allocates a 1 MiB buffer when it is made, and making
+    one per message makes the allocator hand Zenoh fresh (page-faulting) memory for every put."""
+    packer = getattr(_local, "packer", None)
+    if packer is None:
+        packer = _local.packer = msgpack.Packer(use_bin_type=True, autoreset=False)
+    return packer
+
+
+def _chunks(fields: dict[str, Any]) -> list[Any]:
+    """The msgpack encoding of ``fields`` as a few pieces: runs of packed small items, and large
+    binaries as they are (views of the arrays, not yet copied).
+
+    Small items accumulate in one Packer's buffer (a C call each, no bytes object per item);
+    only a large binary cuts the run. Same bytes as ``msgpack.packb(fields)``.
+    """
+    packer = _packer()
+    packer.reset()  # in case an earlier call failed half-way
+    out: list[Any] = []
+
+    def walk(value: Any) -> None:
+        kind = type(value)
+        if kind is dict:
+            packer.pack_map_header(len(value))
+            for k, v in value.items():
+                packer.pack(k)
+                if type(v) in _CONTAINERS:
+                    walk(v)
+                else:
+                    packer.pack(v)
+        elif kind is list or kind is tuple:
+            packer.pack_array_header(len(value))
+            for v in value:
+                walk(v)
+        elif (kind is memoryview or kind is bytearray) and len(value) >= _LARGE_BIN:
+            out.append(packer.bytes())
+            packer.reset()
+            out.append(_bin_header(len(value)))
+            out.append(value)
+        else:
+            packer.pack(value)
+
+    walk(fields)
+    out.append(packer.bytes())
+    packer.reset()
+    return out
 
 
 def encode(message: Message, *, allocate: Callable[[int], bytearray] | None = None) -> bytes | bytearray:
@@ -111,96 +146,111 @@ def encode(message: Message, *, allocate: Callable[[int], bytearray] | None = No
     fields = message.model_dump(mode="python")
     if not _has_arrays(type(message)):
         return msgpack.packb(fields, use_bin_type=True)
-    chunks: list[Any] = []
-    _chunks(fields, chunks)
+    chunks = _chunks(fields)
     size = sum(len(c) for c in chunks)
     payload = allocate(size) if allocate is not None else bytearray(size)
-    # Slice assignment into one buffer: bytes.join is ~20x slower on memoryviews.
+    # One memcpy per chunk through a memoryview of the buffer: a bytearray's own slice assignment
+    # first copies a non-bytearray source into a temporary bytearray (two copies of each array).
+    view = memoryview(payload)
     position = 0
     for chunk in chunks:
-        payload[position : position + len(chunk)] = chunk
-        position += len(chunk)
+        end = position + len(chunk)
+        view[position:end] = chunk
+        position = end
+    view.release()
     return payload
 
 
-class _Reader:
-    """A msgpack reader over received bytes whose binaries are zero-copy memoryviews.
+# msgpack type bytes -> (struct format, size): fixed-size numbers, and the length prefixes of
+# bin / str / array / map.
+_SIMPLE: dict[int, Any] = {0xC0: None, 0xC2: False, 0xC3: True}
+_NUMBER = {
+    0xCA: (">f", 4), 0xCB: (">d", 8),
+    0xCC: (">B", 1), 0xCD: (">H", 2), 0xCE: (">I", 4), 0xCF: (">Q", 8),
+    0xD0: (">b", 1), 0xD1: (">h", 2), 0xD2: (">i", 4), 0xD3: (">q", 8),
+}  # fmt: skip
+_LENGTH = {
+    0xC4: (">B", 1), 0xC5: (">H", 2), 0xC6: (">I", 4),  # bin
+    0xD9: (">B", 1), 0xDA: (">H", 2), 0xDB: (">I", 4),  # str
+    0xDC: (">H", 2), 0xDD: (">I", 4),  # array
+    0xDE: (">H", 2), 0xDF: (">I", 4),  # map
+}  # fmt: skip
+_ARRAY, _MAP = 0xDC, 0xDE
+_unpack_from = struct.unpack_from
 
-    Only used for large payloads: msgpack's own unpacker copies every binary.
+
+def _truncated() -> ValueError:
+    return ValueError("payload is truncated")
+
+
+def _read(view: memoryview, pos: int, end: int, depth: int) -> tuple[Any, int]:
+    """One msgpack value at ``pos`` of ``view``: (value, position after it).
+
+    Binaries come out as zero-copy memoryviews of ``view``. Used for large payloads only:
+    msgpack's own unpacker copies every binary.
     """
-
-    __slots__ = ("buf", "pos", "view")
-
-    def __init__(self, payload: bytes | bytearray | memoryview) -> None:
-        self.view = memoryview(payload).cast("B")
-        self.buf = self.view
-        self.pos = 0
-
-    def _take(self, n: int) -> memoryview:
-        start, end = self.pos, self.pos + n
-        if end > len(self.view):
-            raise ValueError("payload is truncated")
-        self.pos = end
-        return self.view[start:end]
-
-    def _uint(self, n: int) -> int:
-        return int.from_bytes(self._take(n), "big")
-
-    def read(self, depth: int = 0) -> Any:
-        if depth > 64:
-            raise ValueError("payload nests too deeply")
-        b = self._uint(1)
-        if b <= 0x7F:
-            return b
-        if b >= 0xE0:
-            return b - 0x100
-        if 0x80 <= b <= 0x8F:
-            return self._map(b & 0x0F, depth)
-        if 0x90 <= b <= 0x9F:
-            return [self.read(depth + 1) for _ in range(b & 0x0F)]
-        if 0xA0 <= b <= 0xBF:
-            return self._str(b & 0x1F)
-        simple = {0xC0: None, 0xC2: False, 0xC3: True}
-        if b in simple:
-            return simple[b]
-        if b in (0xC4, 0xC5, 0xC6):
-            return self._take(self._uint({0xC4: 1, 0xC5: 2, 0xC6: 4}[b]))
-        if b == 0xCA:
-            return struct.unpack(">f", self._take(4))[0]
-        if b == 0xCB:
-            return struct.unpack(">d", self._take(8))[0]
-        if 0xCC <= b <= 0xCF:
-            return self._uint(1 << (b - 0xCC))
-        if 0xD0 <= b <= 0xD3:
-            return int.from_bytes(self._take(1 << (b - 0xD0)), "big", signed=True)
-        if b in (0xD9, 0xDA, 0xDB):
-            return self._str(self._uint({0xD9: 1, 0xDA: 2, 0xDB: 4}[b]))
-        if b in (0xDC, 0xDD):
-            return [self.read(depth + 1) for _ in range(self._uint(2 if b == 0xDC else 4))]
-        if b in (0xDE, 0xDF):
-            return self._map(self._uint(2 if b == 0xDE else 4), depth)
+    if pos >= end:
+        raise _truncated()
+    b = view[pos]
+    pos += 1
+    if b <= 0x7F:
+        return b, pos
+    if b >= 0xE0:
+        return b - 0x100, pos
+    if b <= 0x8F:
+        n, kind = b & 0x0F, _MAP
+    elif b <= 0x9F:
+        n, kind = b & 0x0F, _ARRAY
+    elif b <= 0xBF:
+        stop = pos + (b & 0x1F)
+        if stop > end:
+            raise _truncated()
+        return str(view[pos:stop], "utf-8"), stop
+    elif b in _SIMPLE:
+        return _SIMPLE[b], pos
+    elif b in _NUMBER:
+        fmt, size = _NUMBER[b]
+        if pos + size > end:
+            raise _truncated()
+        return _unpack_from(fmt, view, pos)[0], pos + size
+    elif b in _LENGTH:
+        fmt, size = _LENGTH[b]
+        if pos + size > end:
+            raise _truncated()
+        n = _unpack_from(fmt, view, pos)[0]
+        pos += size
+        if b <= 0xDB:  # bin or str
+            stop = pos + n
+            if stop > end:
+                raise _truncated()
+            return (view[pos:stop] if b <= 0xC6 else str(view[pos:stop], "utf-8")), stop
+        kind = _ARRAY if b <= 0xDD else _MAP
+    else:
         raise ValueError(f"unsupported msgpack type byte 0x{b:02x}")
-
-    def _str(self, n: int) -> str:
-        return str(self._take(n), "utf-8")
-
-    def _map(self, n: int, depth: int) -> dict[Any, Any]:
-        out = {}
+    if depth >= 64:
+        raise ValueError("payload nests too deeply")
+    if kind == _ARRAY:
+        items = []
         for _ in range(n):
-            k = self.read(depth + 1)
-            if not isinstance(k, str | int):
-                raise ValueError("map keys must be strings or integers")
-            out[k] = self.read(depth + 1)
-        return out
+            value, pos = _read(view, pos, end, depth + 1)
+            items.append(value)
+        return items, pos
+    mapping = {}
+    for _ in range(n):
+        key, pos = _read(view, pos, end, depth + 1)
+        if not isinstance(key, str | int):
+            raise ValueError("map keys must be strings or integers")
+        mapping[key], pos = _read(view, pos, end, depth + 1)
+    return mapping, pos
 
 
 def _unpack(payload: bytes | bytearray | memoryview) -> Any:
     if len(payload) < _LARGE_BIN:
         return msgpack.unpackb(payload, raw=False, use_list=True, strict_map_key=True)
-    reader = _Reader(payload)
-    value = reader.read()
-    if reader.pos != len(reader.view):
-        raise ValueError(f"{len(reader.view) - reader.pos} bytes of extra data after the payload")
+    view = memoryview(payload).cast("B")
+    value, pos = _read(view, 0, len(view), 0)
+    if pos != len(view):
+        raise ValueError(f"{len(view) - pos} bytes of extra data after the payload")
     return value
 
 

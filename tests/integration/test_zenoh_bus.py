@@ -150,3 +150,31 @@ def test_mixed_sizes_keep_publication_order_across_keys(bus_pair: tuple[ZenohBus
         assert [(s.key, s.payload) for s in got] == list(zip(keys_sent, payloads, strict=True))
 
     asyncio.run(main())
+
+
+def test_keep_newest_over_the_network_while_the_consumer_is_busy(bus_pair: tuple[ZenohBus, ZenohBus]) -> None:
+    """Large frames wait in Zenoh's buffers: the queue still keeps only the newest, counts what it
+    pushed out, and the frames it hands over are intact."""
+
+    async def main() -> None:
+        from telepick.qos import SENSOR, Qos, QueuePolicy
+
+        a, b = bus_pair
+        key = keys.capture_rgbd("c1", "wrist")
+        qos = Qos(SENSOR.block_when_congested, SENSOR.priority, SENSOR.express, QueuePolicy.KEEP_NEWEST, 2)
+        sub = b.subscribe(key, RGBDFrame, qos=qos)
+        a.publish_raw_prepare(key)
+        assert a.wait_for_matching([key], timeout_s=5)
+        for i in range(6):
+            a.publish(key, _frame(i))
+        deadline = asyncio.get_running_loop().time() + 10
+        while sub.received < 6 and asyncio.get_running_loop().time() < deadline:
+            await asyncio.sleep(0.01)  # the consumer is "busy": it does not read
+        assert (sub.received, sub.dropped) == (6, 4)
+        got = [await sub.next(5) for _ in range(2)]
+        assert [f.sequence for f in got] == [4, 5]
+        assert got[1] == _frame(5)
+        with pytest.raises(TimeoutError):
+            await sub.next(0.05)
+
+    asyncio.run(main())

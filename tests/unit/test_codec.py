@@ -219,3 +219,61 @@ def test_every_schema_has_a_version_and_a_json_schema() -> None:
     for model in models:
         assert model is not None
         assert model.model_json_schema()["additionalProperties"] is False
+
+
+# Values msgpack can carry, with binaries on both sides of the zero-copy threshold.
+_BINARIES = st.one_of(
+    st.binary(max_size=64),
+    st.integers(16 * 1024 - 2, 16 * 1024 + 2).map(lambda n: bytes(range(256)) * (n // 256) + bytes(n % 256)),
+)
+_SCALARS = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(-(2**63), 2**64 - 1),
+    st.floats(allow_nan=False),
+    st.text(max_size=40),
+    _BINARIES,
+)
+_VALUES = st.recursive(
+    _SCALARS,
+    lambda inner: st.one_of(
+        st.lists(inner, max_size=5),
+        st.dictionaries(st.one_of(st.text(max_size=10), st.integers(-5, 300)), inner, max_size=5),
+    ),
+    max_leaves=20,
+)
+
+
+def _plain(value: object) -> object:
+    """Binaries as bytes, so that views and bytes compare."""
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_plain(v) for v in value]
+    if isinstance(value, memoryview):
+        return bytes(value)
+    return value
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.dictionaries(st.text(max_size=10), _VALUES, max_size=6))
+def test_chunked_encoding_is_the_same_bytes_as_msgpack(fields: dict[str, object]) -> None:
+    # Binaries go in as views and bytearrays (as arrays do): large ones take the zero-copy path.
+    def as_views(value: object) -> object:
+        if isinstance(value, dict):
+            return {k: as_views(v) for k, v in value.items()}
+        if isinstance(value, list):
+            return [as_views(v) for v in value]
+        if isinstance(value, bytes):
+            return memoryview(value) if len(value) % 2 else bytearray(value)
+        return value
+
+    chunks = codec._chunks(as_views(fields))  # type: ignore[arg-type]
+    assert b"".join(bytes(c) for c in chunks) == msgpack.packb(fields, use_bin_type=True)
+
+
+@settings(max_examples=200, deadline=None)
+@given(_VALUES)
+def test_zero_copy_reader_agrees_with_msgpack(value: object) -> None:
+    payload = msgpack.packb([value, b"\x00" * 16 * 1024], use_bin_type=True)  # large: our reader
+    assert _plain(codec._unpack(payload)) == msgpack.unpackb(payload, raw=False, strict_map_key=False)
