@@ -196,7 +196,7 @@ def test_a_part_picked_turned_about_its_near_symmetry_still_lands_on_the_target(
     target = np.array([0.2, 0.15, 0.4])
     _, lying, _ = _pick_and_place(model, start, world, body, body.world_from_body @ turn, target)
     lies_at = lying[:3, :3] @ box_centre + lying[:3, 3]
-    assert np.linalg.norm(lies_at[:2] - target[:2]) < 0.005  # 7.9 mm with the box centre set on the target
+    assert np.linalg.norm(lies_at[:2] - target[:2]) < 0.005  # 8.1 mm with the box centre set on the target
 
 
 def test_the_fast_collision_states_agree_with_the_exhaustive_check(model: RobotModel, world, start: np.ndarray) -> None:
