@@ -6,8 +6,8 @@ perfect scan would give). A query is a free-space motion between two tool-down c
 or a free table point: from where a pick or place left the arm to the next pre-grasp, and
 harder (low over the parts). Some cannot go straight in joint space (the arm would sweep
 through a part) and need the planner; the figures are given over all motions and over those
-searched. Both planners solve the same
-queries; a motion's time is planning, simplification and time parameterisation together.
+searched. Both planners solve the same queries; a motion's time is planning, simplification
+and time parameterisation together.
 """
 
 from __future__ import annotations

@@ -113,9 +113,7 @@ class PlannerNode:
     settings: PlannerSettings
     bus: Bus
     model: RobotModel = field(default_factory=RobotModel)
-    grasps: dict[tuple[str, int], list[Grasp]] = field(default_factory=dict)
     grasp_jobs: dict[tuple[str, int], asyncio.Future] = field(default_factory=dict)
-    place_centres: dict[tuple[str, int], np.ndarray] = field(default_factory=dict)  # see sequence.place_centre
     held: HeldObject | None = None
     sequencer: Sequencer | None = None
     model_stamp_nanos: int = -1
@@ -186,19 +184,16 @@ class PlannerNode:
         return detections
 
     async def _template_grasps(self, name: str) -> tuple[list[Grasp], np.ndarray, np.ndarray]:
-        """The template's grasps and hull (from the cache, a computation under way, or now) and
-        the centre a place sets on its target."""
+        """The template's grasps, hull and the centre a place sets on its target (from the cache,
+        a computation under way, or now)."""
         template = await self._first(keys.objectdb_object(self.cell_key, name), ObjectTemplate)
         if template is None:
             raise PlannerError(f"the object library has no template {name!r}")
-        grasps, hull = await self.prepare(template)
-        key = (template.name, template.version)
-        if key not in self.place_centres:
-            self.place_centres[key] = await asyncio.to_thread(place_centre, template.points, template.mesh_vertices)
-        return grasps, hull, self.place_centres[key]
+        return await self.prepare(template)
 
-    async def prepare(self, template: ObjectTemplate) -> tuple[list[Grasp], np.ndarray]:
-        """Compute (once per name and version) a template's grasps and hull, in a worker thread.
+    async def prepare(self, template: ObjectTemplate) -> tuple[list[Grasp], np.ndarray, np.ndarray]:
+        """Compute (once per name and version) a template's grasps, hull and place centre, in a
+        worker thread.
 
         Called when objectdb announces a put, for every template at start, and at pick time;
         a computation already under way is awaited, not repeated.
@@ -214,8 +209,9 @@ class PlannerNode:
             self.grasp_jobs.pop(key, None)  # a failed computation may be tried again
             raise
 
-    async def _compute_grasps(self, template: ObjectTemplate) -> tuple[list[Grasp], np.ndarray]:
-        """The grasps stored with the template, else computed now and stored with it."""
+    async def _compute_grasps(self, template: ObjectTemplate) -> tuple[list[Grasp], np.ndarray, np.ndarray]:
+        """The grasps stored with the template, else computed now and stored with it; its hull
+        and the centre a place sets on its target (:func:`~.sequence.place_centre`)."""
         started = time.perf_counter()
         points, normals, hull = template_shape(template)
         if template.grasps is not None:
@@ -225,12 +221,12 @@ class PlannerNode:
             grasps, hull = await asyncio.to_thread(lambda: (antipodal_grasps(points, normals), hull_vertices(hull)))
             await self._store_grasps(template, grasps)
             source = "computed"
-        self.grasps[(template.name, template.version)] = grasps
+        centre = await asyncio.to_thread(place_centre, template.points, template.mesh_vertices)
         log.info(
             "%d grasps for %s v%d (%s) in %.2f s",
             len(grasps), template.name, template.version, source, time.perf_counter() - started,
         )  # fmt: skip
-        return grasps, hull
+        return grasps, hull, centre
 
     async def _store_grasps(self, template: ObjectTemplate, grasps: list[Grasp]) -> None:
         """Put the grasps into objectdb with the template (a failure only costs a recomputation later)."""
@@ -281,7 +277,6 @@ class PlannerNode:
                 else:
                     for key in [k for k in self.grasp_jobs if k[0] == change.name]:
                         self.grasp_jobs.pop(key, None)
-                        self.grasps.pop(key, None)
         finally:
             changes.close()
             for task in background:

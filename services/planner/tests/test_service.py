@@ -223,7 +223,7 @@ def test_grasps_are_stored_with_the_template_and_read_back(scenario: dict, monke
 
     monkeypatch.setattr(planner_service, "antipodal_grasps", no_computing)
     node = planner_service.PlannerNode(PlannerSettings(), InMemoryBus())
-    grasps, hull = asyncio.run(node.prepare(stored))
+    grasps, hull, _ = asyncio.run(node.prepare(stored))
     assert len(grasps) == len(stored.grasps.width_m) and len(hull) > 0
     assert np.allclose(grasps[0].object_from_tcp, stored.grasps.object_from_tcp[0])
     assert grasps[-1].width_m == stored.grasps.width_m[-1] and grasps[-1].quality == stored.grasps.quality[-1]
