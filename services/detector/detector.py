@@ -242,7 +242,7 @@ class Detector:
             # Then parallel planes (a mat, a tray, a shelf) that hold a good part of it too.
             total = len(cloud)
             for _ in range(c.max_planes):
-                found = _fit_plane(cloud.points, c.plane_distance_m, c.plane_sample)
+                found = fit_plane_ransac(cloud.points, distance_m=c.plane_distance_m, sample=c.plane_sample)
                 if found is None or len(cloud) < 3:
                     break
                 plane, inliers = found
@@ -743,27 +743,6 @@ class Detector:
             seen,
             through,
         )
-
-
-def _fit_plane(points: np.ndarray, distance_m: float, sample: int) -> tuple[np.ndarray, np.ndarray] | None:
-    """objectdb's RANSAC plane, its candidates scored on an even sample of at most ``sample``
-    points (a table holds most of them: a sample finds it as surely), then refitted (least
-    squares) to its inliers among all the points."""
-    if sample <= 0 or len(points) <= sample:
-        return fit_plane_ransac(points, distance_m=distance_m)
-    found = fit_plane_ransac(points[:: -(-len(points) // sample)], distance_m=distance_m)
-    if found is None:
-        return None
-    plane = found[0]
-    inliers = np.abs(points @ plane[:3] + plane[3]) < distance_m
-    if inliers.sum() >= 3:
-        centre = points[inliers].mean(axis=0)
-        normal = np.linalg.svd(points[inliers] - centre, full_matrices=False)[2][-1]
-        if normal @ plane[:3] < 0:
-            normal = -normal
-        plane = np.r_[normal, -normal @ centre]
-        inliers = np.abs(points @ plane[:3] + plane[3]) < distance_m
-    return plane, inliers
 
 
 def _choice(found: Found) -> float:

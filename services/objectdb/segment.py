@@ -68,13 +68,18 @@ class Segmentation:
 
 
 def fit_plane_ransac(
-    points: np.ndarray, *, distance_m: float, iterations: int = 256, seed: int = 0
+    points: np.ndarray, *, distance_m: float, iterations: int = 256, seed: int = 0, sample: int = 0
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """The plane with the most inliers among ``iterations`` random triples: (plane, inlier mask).
 
     All candidate planes are scored at once (points x planes, in chunks of points); the winner
-    is refitted to its inliers by least squares (smallest singular vector).
+    is refitted to its inliers by least squares (smallest singular vector). ``sample`` > 0: the
+    search runs on an even sample of at most that many points (a plane that holds most of them,
+    a table, is found as surely), and its plane is refitted to its inliers among all of them.
     """
+    if sample > 0 and len(points) > sample:
+        found = fit_plane_ransac(points[:: -(-len(points) // sample)], distance_m=distance_m, iterations=iterations, seed=seed)
+        return None if found is None else _refit_plane(points, found[0], distance_m)
     if len(points) < 3:
         return None
     rng = np.random.default_rng(seed)
@@ -98,6 +103,19 @@ def fit_plane_ransac(
     normal = vt[-1]
     plane = np.r_[normal, -normal @ centre]
     inliers = np.abs(points @ plane[:3] + plane[3]) < distance_m
+    return plane, inliers
+
+
+def _refit_plane(points: np.ndarray, plane: np.ndarray, distance_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """``plane`` refitted (least squares, its normal's side kept) to its inliers among ``points``."""
+    inliers = np.abs(points @ plane[:3] + plane[3]) < distance_m
+    if inliers.sum() >= 3:
+        centre = points[inliers].mean(axis=0)
+        normal = np.linalg.svd(points[inliers] - centre, full_matrices=False)[2][-1]
+        if normal @ plane[:3] < 0:
+            normal = -normal
+        plane = np.r_[normal, -normal @ centre]
+        inliers = np.abs(points @ plane[:3] + plane[3]) < distance_m
     return plane, inliers
 
 
