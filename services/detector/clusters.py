@@ -23,6 +23,8 @@ import itertools
 import numpy as np
 from scipy.spatial import ConvexHull, cKDTree
 
+from .grouping import apply_poses, kabsch
+
 __all__ = [
     "axis_rotations",
     "batched_icp",
@@ -135,20 +137,6 @@ def initial_poses(
     return poses
 
 
-def _kabsch_batched(p: np.ndarray, q: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per hypothesis, the (R, t) minimising sum w |R p + t - q|^2; p, q (H, n, 3), w (H, n)."""
-    total = np.maximum(w.sum(axis=1, keepdims=True), 1e-12)
-    mp = np.einsum("hn,hni->hi", w, p) / total
-    mq = np.einsum("hn,hni->hi", w, q) / total
-    cov = np.matmul((w[..., None] * (p - mp[:, None])).transpose(0, 2, 1), q - mq[:, None])
-    u, _, vt = np.linalg.svd(cov)
-    d = np.sign(np.linalg.det(np.einsum("hji,hkj->hik", vt, u)))
-    fix = np.ones((len(p), 3))
-    fix[:, 2] = d
-    r = np.einsum("hji,hj,hkj->hik", vt, fix, u)
-    return r, mq - np.einsum("hij,hj->hi", r, mp)
-
-
 def batched_icp(
     poses: np.ndarray,
     cluster: np.ndarray,
@@ -168,19 +156,15 @@ def batched_icp(
     poses = poses.copy()
     share = np.zeros(len(poses))
     for threshold, count in zip(thresholds, keep, strict=True):
-        r, t = poses[:, :3, :3], poses[:, :3, 3]
-        # R^T (c - t) for every hypothesis at once: c @ R_h - t_h @ R_h (one matrix product).
-        stacked = r.transpose(1, 0, 2).reshape(3, -1)  # [i, 3h + j] = R_h[i, j]
-        local = (cluster @ stacked).reshape(len(cluster), len(poses), 3).transpose(1, 0, 2)
-        local = local - np.einsum("hi,hij->hj", t, r)[:, None]
+        local = apply_poses(np.linalg.inv(poses), cluster)  # the cluster in each hypothesis' model frame
         d, idx = tree.query(local.reshape(-1, 3), distance_upper_bound=threshold, workers=1)
         d, idx = d.reshape(len(poses), -1), idx.reshape(len(poses), -1)
         w = np.isfinite(d).astype(float)
         share = w.mean(axis=1)
         p = model[np.minimum(idx, len(model) - 1)]
-        r_new, t_new = _kabsch_batched(p, np.broadcast_to(cluster, p.shape), w)
+        fitted = kabsch(p, np.broadcast_to(cluster, p.shape), w)
         ok = w.sum(axis=1) >= 6
-        poses[ok, :3, :3], poses[ok, :3, 3] = r_new[ok], t_new[ok]
+        poses[ok] = fitted[ok]
         order = np.argsort(-share, kind="stable")[:count]
         poses, share = poses[order], share[order]
     return poses, share

@@ -145,7 +145,7 @@ def kabsch(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None = 
     src = source if batched else source[None]
     dst = target if batched else target[None]
     w = np.ones(src.shape[:2]) if weights is None else (weights if batched else weights[None])
-    total = w.sum(axis=1, keepdims=True)[..., None]
+    total = np.maximum(w.sum(axis=1, keepdims=True), 1e-12)[..., None]  # no weight: any pose, not NaN
     cs = (w[..., None] * src).sum(axis=1, keepdims=True) / total
     cd = (w[..., None] * dst).sum(axis=1, keepdims=True) / total
     h = np.matmul((w[..., None] * (src - cs)).transpose(0, 2, 1), dst - cd)
