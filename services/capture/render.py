@@ -407,8 +407,8 @@ class TwinRenderer:
         self, world: CellWorld, arm_q: np.ndarray | None, gripper_angle_rad: float, world_from_camera: np.ndarray
     ) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[tuple[float, float, float]], bool]:
         """Arm, gripper and held body (in the world frame; links wholly outside the view left
-        out), their colours, and whether the held body is the last of them; nothing if no
-        vertex of them is in view."""
+        out), their colours, and whether the held body is the last of them. (Whether any pixel
+        can see them is up to their screen rectangles.)"""
         meshes, colours = [], []
         if self.camera.render_robot and arm_q is not None and self.model is not None:
             links = self.model.link_geometries
@@ -428,8 +428,6 @@ class TwinRenderer:
             body = world.body(world.holding)
             meshes.append((body.vertices_in_world(), body.triangles))
             colours.append(body.colour_rgb)
-        if not any(self._in_view(vertices, world_from_camera) for vertices, _ in meshes):
-            return [], [], False  # nothing of it in view: no second cast
         return meshes, colours, held
 
     def _may_be_in_view(self, box_corners: np.ndarray, world_from_link: np.ndarray, world_from_camera: np.ndarray) -> bool:
@@ -450,17 +448,6 @@ class TwinRenderer:
             or np.all(y > bottom * z)
         )
         return not outside
-
-    def _in_view(self, vertices: np.ndarray, world_from_camera: np.ndarray) -> bool:
-        c = (vertices - world_from_camera[:3, 3]) @ world_from_camera[:3, :3]
-        front = c[:, 2] > 1e-3
-        if not front.any():
-            return False
-        c = c[front]
-        u = self.camera.fx * c[:, 0] / c[:, 2] + self.camera.cx
-        v = self.camera.fy * c[:, 1] / c[:, 2] + self.camera.cy
-        margin = 0.02 * self.camera.width
-        return bool(np.any((u > -margin) & (u < self.camera.width + margin) & (v > -margin) & (v < self.camera.height + margin)))
 
     def _screen_rect(self, points: np.ndarray, world_from_camera: np.ndarray) -> tuple[int, int, int, int] | None:
         """Rows ``[r0, r1)`` and columns ``[c0, c1)`` holding every pixel whose ray can hit the
