@@ -7,6 +7,9 @@ receiver a client session in a child process (as two services would be):
   (both clocks are this machine's), and how many never arrived;
 - round trip: ping on one key, the child echoes on another; p50/p99 over many trips.
 
+Both sides stay open for the whole case and are measured in alternating rounds (throughput: the
+median over rounds), so that the shared machine's changing load does not favour either.
+
 "typed" = RGBDFrame (or a small LogEvent) through :class:`ZenohBus`: our codec on both sides,
 the asyncio bridge on the receiving side, decode + re-encode in the echo. "raw" = bytes of the
 same size through plain zenoh-python publishers and callbacks with the same QoS.
@@ -23,7 +26,8 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass
+from collections.abc import Awaitable, Callable
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -174,120 +178,6 @@ def _start_sink(mode: str, endpoint: str, kind: str, qos_name: str, count: int) 
     )
 
 
-def _result(sent: int, received: int, size: int, first_ns: int, last_ns: int, rtts: list[float]) -> CaseResult:
-    elapsed = max((last_ns - first_ns) / 1e9, 1e-9)
-    return CaseResult(
-        throughput_mb_s=received * size / elapsed / 1e6,
-        throughput_msg_s=received / elapsed,
-        rtt_p50_ms=float(np.percentile(rtts, 50)),
-        rtt_p99_ms=float(np.percentile(rtts, 99)),
-        lost=sent - received,
-        sent=sent,
-        payload_bytes=size,
-    )
-
-
-async def _typed_case(endpoint: str, kind: str, qos_name: str, count: int, trips: int) -> CaseResult:
-    message = _message(kind)
-    model = type(message)
-    k = _keys("typed")
-    qos = _qos(qos_name, count)
-    sink = _start_sink("typed", endpoint, kind, qos_name, count)
-    bus = ZenohBus.open(BusSettings(connect=[endpoint]))
-    try:
-        pong = bus.subscribe(k["pong"], model, qos=qos)
-        for key in (k["burst"], k["ping"]):
-            bus.publish_raw_prepare(key, qos=qos)
-        if not bus.wait_for_matching([k["burst"], k["ping"]], timeout_s=30.0):
-            raise RuntimeError("the benchmark's receiver did not come up")
-        await asyncio.sleep(0.3)  # the pong publisher of the child, too
-
-        async def received() -> tuple[int, int]:
-            reply = [r async for r in bus.query(k["count"], LogEvent, timeout_s=2.0)]
-            return (int(reply[0].message), reply[0].stamp_nanos) if reply else (0, 0)
-
-        first_ns = time.time_ns()
-        for _ in range(count):
-            bus.publish(k["burst"], message, qos=qos)
-        got, last_ns = await _wait_for_count(received, count)
-
-        rtts: list[float] = []
-        for i in range(trips + WARMUP_TRIPS):
-            t0 = time.perf_counter()
-            bus.publish(k["ping"], message, qos=qos)
-            await pong.next(5.0)
-            if i >= WARMUP_TRIPS:
-                rtts.append((time.perf_counter() - t0) * 1e3)
-        bus.publish_raw(k["quit"], b"")
-        return _result(count, got, len(encode(message)), first_ns, last_ns, rtts)
-    finally:
-        await bus.close()
-        _stop(sink)
-
-
-async def _wait_for_count(received: Any, count: int) -> tuple[int, int]:
-    """Poll the receiver until it has everything, or nothing more came for a second."""
-    got, last_ns = 0, 0
-    quiet_since = time.monotonic()
-    while time.monotonic() - quiet_since < 1.0:
-        now, now_last = await received()
-        if now != got:
-            got, last_ns, quiet_since = now, now_last, time.monotonic()
-        if got >= count:
-            break
-        await asyncio.sleep(0.02)
-    return got, last_ns
-
-
-def _raw_case(endpoint: str, kind: str, qos_name: str, count: int, trips: int) -> CaseResult:
-    import zenoh
-
-    payload = encode(_message(kind))
-    k = _keys("raw")
-    kwargs = _zenoh_kwargs(_qos(qos_name, count))
-    sink = _start_sink("raw", endpoint, kind, qos_name, count)
-    session = zenoh.open(zenoh_config(BusSettings(connect=[endpoint])))
-    try:
-        arrived = threading.Event()
-        pong = session.declare_subscriber(k["pong"], lambda s: (s.payload.to_bytes(), arrived.set()))
-        burst_pub = session.declare_publisher(k["burst"], **kwargs)
-        ping_pub = session.declare_publisher(k["ping"], **kwargs)
-        deadline = time.monotonic() + 30.0
-        while not (burst_pub.matching_status.matching and ping_pub.matching_status.matching) and time.monotonic() < deadline:
-            time.sleep(0.01)
-        time.sleep(0.3)
-
-        async def received() -> tuple[int, int]:
-            def ask() -> tuple[int, int]:
-                for reply in session.get(k["count"], timeout=2.0):
-                    if reply.ok is not None:
-                        n, last = reply.ok.payload.to_string().split(",")
-                        return int(n), int(last)
-                return 0, 0
-
-            return await asyncio.to_thread(ask)
-
-        first_ns = time.time_ns()
-        for _ in range(count):
-            burst_pub.put(payload)
-        got, last_ns = asyncio.run(_wait_for_count(received, count))
-
-        rtts: list[float] = []
-        for i in range(trips + WARMUP_TRIPS):
-            arrived.clear()
-            t0 = time.perf_counter()
-            ping_pub.put(payload)
-            arrived.wait(5.0)
-            if i >= WARMUP_TRIPS:
-                rtts.append((time.perf_counter() - t0) * 1e3)
-        session.put(k["quit"], b"")
-        pong.undeclare()
-        return _result(count, got, len(payload), first_ns, last_ns, rtts)
-    finally:
-        session.close()
-        _stop(sink)
-
-
 def _stop(process: subprocess.Popen[bytes]) -> None:
     try:
         process.wait(5.0)
@@ -296,37 +186,241 @@ def _stop(process: subprocess.Popen[bytes]) -> None:
         process.wait()
 
 
-def run_bench(*, as_json: bool, count_large: int = 200, count_small: int = 5000, trips: int = 100) -> int:
-    """Run every case and print a table (or one JSON object); returns the exit code."""
+@dataclass
+class _Tally:
+    """What one side measured over all its rounds."""
+
+    size: int
+    sent: int = 0
+    received: int = 0
+    rates: list[float] = field(default_factory=list)  # msg/s, one per round
+    rtts: list[float] = field(default_factory=list)  # ms, every trip of every round
+
+    def result(self) -> CaseResult:
+        msg_s = float(np.median(self.rates))
+        return CaseResult(
+            throughput_mb_s=msg_s * self.size / 1e6,
+            throughput_msg_s=msg_s,
+            rtt_p50_ms=float(np.percentile(self.rtts, 50)),
+            rtt_p99_ms=float(np.percentile(self.rtts, 99)),
+            lost=self.sent - self.received,
+            sent=self.sent,
+            payload_bytes=self.size,
+        )
+
+
+async def _wait_for_count(received: Callable[[], Awaitable[tuple[int, int]]], target: int) -> tuple[int, int]:
+    """Poll the receiver's running count until it reaches ``target``, or nothing more came for
+    a second: (count, receive time of its last message)."""
+    got, last_ns = 0, 0
+    quiet_since = time.monotonic()
+    while time.monotonic() - quiet_since < 1.0:
+        now, now_last = await received()
+        if now != got:
+            got, last_ns, quiet_since = now, now_last, time.monotonic()
+        if got >= target:
+            break
+        await asyncio.sleep(0.02)
+    return got, last_ns
+
+
+class _Side:
+    """One way of sending (typed bus, or raw zenoh-python) to its receiver process, kept open
+    for every round: a burst (throughput, loss) and a series of round trips per round."""
+
+    def __init__(self, mode: str, endpoint: str, kind: str, qos_name: str, count: int) -> None:
+        self.keys = _keys(mode)
+        self.tally = _Tally(0)
+        self._sink = _start_sink(mode, endpoint, kind, qos_name, count)
+
+    async def received(self) -> tuple[int, int]:
+        """The receiver's running count and the receive time of its last message."""
+        raise NotImplementedError
+
+    def send_burst(self, count: int) -> None:
+        raise NotImplementedError
+
+    async def trip(self) -> float:
+        """One round trip, ms."""
+        raise NotImplementedError
+
+    async def run_round(self, count: int, trips: int) -> None:
+        before, _ = await self.received()
+        first_ns = time.time_ns()
+        self.send_burst(count)
+        got, last_ns = await _wait_for_count(self.received, before + count)
+        tally = self.tally
+        tally.sent += count
+        tally.received += got - before
+        tally.rates.append((got - before) / max((last_ns - first_ns) / 1e9, 1e-9))
+        for i in range(trips + WARMUP_TRIPS):
+            rtt = await self.trip()
+            if i >= WARMUP_TRIPS:
+                tally.rtts.append(rtt)
+
+    async def close(self) -> None:
+        _stop(self._sink)
+
+
+class _TypedSide(_Side):
+    """RGBDFrame / LogEvent through ZenohBus on both ends."""
+
+    def __init__(self, endpoint: str, kind: str, qos_name: str, count: int) -> None:
+        super().__init__("typed", endpoint, kind, qos_name, count)
+        self.message = _message(kind)
+        self.tally = _Tally(len(encode(self.message)))
+        self.qos = _qos(qos_name, count)
+        self.bus = ZenohBus.open(BusSettings(connect=[endpoint]))
+        self.pong = self.bus.subscribe(self.keys["pong"], type(self.message), qos=self.qos)
+        for key in (self.keys["burst"], self.keys["ping"]):
+            self.bus.publish_raw_prepare(key, qos=self.qos)
+
+    async def ready(self) -> None:
+        if not self.bus.wait_for_matching([self.keys["burst"], self.keys["ping"]], timeout_s=30.0):
+            raise RuntimeError("the benchmark's receiver did not come up")
+
+    async def received(self) -> tuple[int, int]:
+        reply = [r async for r in self.bus.query(self.keys["count"], LogEvent, timeout_s=2.0)]
+        return (int(reply[0].message), reply[0].stamp_nanos) if reply else (0, 0)
+
+    def send_burst(self, count: int) -> None:
+        for _ in range(count):
+            self.bus.publish(self.keys["burst"], self.message, qos=self.qos)
+
+    async def trip(self) -> float:
+        t0 = time.perf_counter()
+        self.bus.publish(self.keys["ping"], self.message, qos=self.qos)
+        await self.pong.next(5.0)
+        return (time.perf_counter() - t0) * 1e3
+
+    async def close(self) -> None:
+        self.bus.publish_raw(self.keys["quit"], b"")
+        await self.bus.close()
+        await super().close()
+
+
+class _RawSide(_Side):
+    """Bytes of the same size through plain zenoh-python publishers and callbacks."""
+
+    def __init__(self, endpoint: str, kind: str, qos_name: str, count: int) -> None:
+        import zenoh
+
+        super().__init__("raw", endpoint, kind, qos_name, count)
+        self.payload = encode(_message(kind))
+        self.tally = _Tally(len(self.payload))
+        kwargs = _zenoh_kwargs(_qos(qos_name, count))
+        self.session = zenoh.open(zenoh_config(BusSettings(connect=[endpoint])))
+        self.arrived = threading.Event()
+        self.pong = self.session.declare_subscriber(
+            self.keys["pong"], lambda s: (s.payload.to_bytes(), self.arrived.set())
+        )
+        self.burst_pub = self.session.declare_publisher(self.keys["burst"], **kwargs)
+        self.ping_pub = self.session.declare_publisher(self.keys["ping"], **kwargs)
+
+    async def ready(self) -> None:
+        deadline = time.monotonic() + 30.0
+        while not (self.burst_pub.matching_status.matching and self.ping_pub.matching_status.matching):
+            if time.monotonic() > deadline:
+                raise RuntimeError("the benchmark's receiver did not come up")
+            await asyncio.sleep(0.01)
+
+    async def received(self) -> tuple[int, int]:
+        def ask() -> tuple[int, int]:
+            for reply in self.session.get(self.keys["count"], timeout=2.0):
+                if reply.ok is not None:
+                    n, last = reply.ok.payload.to_string().split(",")
+                    return int(n), int(last)
+            return 0, 0
+
+        return await asyncio.to_thread(ask)
+
+    def send_burst(self, count: int) -> None:
+        for _ in range(count):
+            self.burst_pub.put(self.payload)
+
+    async def trip(self) -> float:
+        self.arrived.clear()
+        t0 = time.perf_counter()
+        self.ping_pub.put(self.payload)
+        self.arrived.wait(5.0)  # blocks the loop on purpose: nothing else runs meanwhile
+        return (time.perf_counter() - t0) * 1e3
+
+    async def close(self) -> None:
+        self.session.put(self.keys["quit"], b"")
+        self.pong.undeclare()
+        self.session.close()
+        await super().close()
+
+
+async def _compare(
+    endpoint: str, kind: str, qos_name: str, count: int, trips: int, rounds: int, *, raw_qos: str | None = None
+) -> tuple[CaseResult, CaseResult]:
+    """Typed and raw, both kept open, measured in alternating rounds (typed first in even
+    rounds, raw first in odd ones), so that a change in the machine's load hits both alike."""
+    typed = _TypedSide(endpoint, kind, qos_name, count)
+    raw = _RawSide(endpoint, kind, raw_qos or qos_name, count)
+    try:
+        for side in (typed, raw):
+            await side.ready()
+        await asyncio.sleep(0.3)  # the receivers' pong publishers, too
+        for r in range(rounds):
+            for side in (typed, raw) if r % 2 == 0 else (raw, typed):
+                await side.run_round(count, trips)
+        return typed.tally.result(), raw.tally.result()
+    finally:
+        for side in (typed, raw):
+            await side.close()
+
+
+async def _raw_only(endpoint: str, kind: str, qos_name: str, count: int, trips: int) -> CaseResult:
+    raw = _RawSide(endpoint, kind, qos_name, count)
+    try:
+        await raw.ready()
+        await asyncio.sleep(0.3)
+        await raw.run_round(count, trips)
+        return raw.tally.result()
+    finally:
+        await raw.close()
+
+
+def run_bench(
+    *, as_json: bool, count_large: int = 200, count_small: int = 5000, trips: int = 40, rounds: int = 5
+) -> int:
+    """Run every case and print a table (or one JSON object); returns the exit code.
+
+    Each case runs ``rounds`` rounds per side, alternating typed and raw: throughput is the
+    median over rounds, round-trip percentiles are over every trip of every round.
+    """
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     router = open_router([endpoint])
     try:
-        results: dict[str, Any] = {
-            "typed": asdict(asyncio.run(_typed_case(endpoint, "large", "sensor", count_large, trips))),
-            "raw": asdict(_raw_case(endpoint, "large", "sensor", count_large, trips)),
-            "raw_default_qos": asdict(_raw_case(endpoint, "large", "default", count_large, trips)),
-            "small": {
-                "typed": asdict(asyncio.run(_typed_case(endpoint, "small", "event", count_small, trips * 5))),
-                "raw": asdict(_raw_case(endpoint, "small", "event", count_small, trips * 5)),
-            },
-        }
+        typed, raw = asyncio.run(_compare(endpoint, "large", "sensor", count_large, trips, rounds))
+        small_typed, small_raw = asyncio.run(_compare(endpoint, "small", "event", count_small, trips * 5, rounds))
+        default_qos = asyncio.run(_raw_only(endpoint, "large", "default", count_large, trips))
     finally:
         router.close()
-    typed, raw, small = results["typed"], results["raw"], results["small"]
+    results: dict[str, Any] = {
+        "typed": asdict(typed),
+        "raw": asdict(raw),
+        "raw_default_qos": asdict(default_qos),
+        "small": {"typed": asdict(small_typed), "raw": asdict(small_raw)},
+        "rounds": rounds,
+    }
+    typed_d, raw_d, small = results["typed"], results["raw"], results["small"]
     results["ratios"] = {
-        "throughput_typed_over_raw": typed["throughput_mb_s"] / raw["throughput_mb_s"],
-        "rtt_p50_typed_over_raw": typed["rtt_p50_ms"] / raw["rtt_p50_ms"],
+        "throughput_typed_over_raw": typed_d["throughput_mb_s"] / raw_d["throughput_mb_s"],
+        "rtt_p50_typed_over_raw": typed_d["rtt_p50_ms"] / raw_d["rtt_p50_ms"],
         "small_throughput_typed_over_raw": small["typed"]["throughput_msg_s"] / small["raw"]["throughput_msg_s"],
         "small_rtt_p50_typed_over_raw": small["typed"]["rtt_p50_ms"] / small["raw"]["rtt_p50_ms"],
     }
     if as_json:
         print(json.dumps(results, indent=1))
         return 0
-    print(f"bus benchmark through a router on {endpoint}")
+    print(f"bus benchmark through a router on {endpoint}, {rounds} alternating rounds per case")
     print(f"{'case':<24}{'bytes':>9}{'MB/s':>9}{'msg/s':>9}{'p50 ms':>9}{'p99 ms':>9}{'lost':>6}")
     rows = [
-        ("1.5 MB typed", typed),
-        ("1.5 MB raw", raw),
+        ("1.5 MB typed", typed_d),
+        ("1.5 MB raw", raw_d),
         ("1.5 MB raw default QoS", results["raw_default_qos"]),
         ("64 B typed", small["typed"]),
         ("64 B raw", small["raw"]),

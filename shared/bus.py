@@ -9,10 +9,14 @@ consumer is waiting for it. Decoding and validation happen when the consumer tak
 the loop; a large payload queued behind others stays in Zenoh's buffer until then, so a frame
 that a keep-newest queue pushes out is never even copied.
 
-Where a typed 1.5 MB frame spends more than raw bytes do (``telepick bench bus``): encoding
-copies the arrays into one payload buffer, which zenoh-python then copies again into its own (as
-it does raw bytes); decode and validation; one wake-up of the loop per hop. Run between megabyte
-copies, with cold caches, these Python steps take 3-4x what a micro-benchmark says.
+Large payloads are put from a Zenoh shared-memory pool of the process (:class:`_SharedMemory`):
+one copy into pages that stay mapped, where a plain put copies into fresh pages and then again
+into Zenoh's own shared memory. Where a typed 1.5 MB frame still spends more than raw bytes do
+(``telepick bench bus``): encoding copies the arrays into one payload buffer first; decode and
+validation; one wake-up of the loop per hop; and a receiver that holds its last frame while the
+next arrives gets that one copied into freshly faulted pages (375 page faults, ~0.5 ms, here).
+Run between megabyte copies, with cold caches, the Python steps take 3-4x what a
+micro-benchmark says.
 
 Services only ever see::
 
@@ -392,8 +396,8 @@ class _PendingSample:
     next, and the copy then overlaps whatever the consumer is doing (a blocking put, say), which
     is what keeps a round trip short. Behind a backlog the copy waits for the consumer, in its
     own thread: a frame pushed out of a full keep-newest queue is then never copied at all.
-    (Should Zenoh deliver a payload in shared memory, a queued sample holds that buffer until
-    it is taken.)
+    (A payload that came through shared memory, as on one host it does, holds its buffer in the
+    sender's pool until it is taken: the queue's depth bounds how many.)
     """
 
     __slots__ = ("received_nanos", "sample")
@@ -415,10 +419,63 @@ def _raw_sample(item: RawSample | _PendingSample) -> RawSample:
     return item if isinstance(item, RawSample) else item.raw()
 
 
+class _SharedMemory:
+    """Large payloads put from a Zenoh shared-memory provider of this process.
+
+    A plain put copies the payload into a ``ZBytes`` (fresh pages, faulted in on every frame)
+    and Zenoh copies that again into its own shared memory for a receiver on this host. Written
+    straight into the provider's buffer it is copied once, into pages that stay mapped; a
+    receiver on the same host maps the buffer, a remote one gets it over the network as before.
+    When the pool is full (receivers still hold earlier buffers) or cannot be made (no
+    /dev/shm), a put takes the plain path: a slow receiver never blocks a sender here.
+    """
+
+    MIN_BYTES = 64 * 1024  # below this a plain put is as cheap
+
+    def __init__(self, pool_bytes: int) -> None:
+        self.pool_bytes = pool_bytes
+        self.sent = 0  # payloads put from shared memory
+        self.fallbacks = 0  # large payloads put the plain way (pool full, or too large for it)
+        self._provider: Any = None
+        self._policy: Any = None
+        self._lock = threading.Lock()
+        self._broken = pool_bytes == 0
+
+    def _open(self) -> Any:
+        with self._lock:
+            if self._provider is None and not self._broken:
+                try:
+                    from zenoh import shm
+
+                    self._provider = shm.ShmProvider.default_backend(self.pool_bytes)
+                    self._policy = shm.GarbageCollect()  # reclaim released buffers, never wait
+                except Exception as error:  # no shared memory here: every put stays plain
+                    self._broken = True
+                    log.warning("no Zenoh shared memory (%s): large payloads go the plain way", error)
+            return self._provider
+
+    def wrap(self, payload: bytes | bytearray) -> Any | None:
+        """A shared-memory copy of ``payload`` to put instead of it, or None for a plain put."""
+        size = len(payload)
+        if size < self.MIN_BYTES or self._broken or not isinstance(payload, bytes | bytearray):
+            return None
+        provider = self._provider or self._open()
+        if provider is None:
+            return None
+        try:
+            buffer = provider.alloc(size, self._policy)
+        except Exception:  # the pool is full, or smaller than the payload
+            self.fallbacks += 1
+            return None
+        buffer[0:size] = payload
+        self.sent += 1
+        return buffer
+
+
 class ZenohBus:
     """The bus over a real Zenoh session (client of a router by default)."""
 
-    def __init__(self, session: Any, *, cell: str = "c1") -> None:
+    def __init__(self, session: Any, *, cell: str = "c1", shared_memory_bytes: int = 0) -> None:
         import zenoh
 
         self._zenoh = zenoh
@@ -429,6 +486,7 @@ class ZenohBus:
         self._served = _Served()
         self._counters = _Counters()
         self._pool = _BufferPool()
+        self.shared_memory = _SharedMemory(shared_memory_bytes)
 
     @classmethod
     def open(cls, settings: BusSettings | None = None) -> ZenohBus:
@@ -442,7 +500,7 @@ class ZenohBus:
             raise
         except Exception as error:
             raise BusError(f"cannot open a Zenoh session to {settings.connect}: {error}") from error
-        return cls(session, cell=settings.cell)
+        return cls(session, cell=settings.cell, shared_memory_bytes=settings.shared_memory_mb << 20)
 
     # -- publish ---------------------------------------------------------------------------
     def _encoding(self, name: str) -> Any:
@@ -473,11 +531,12 @@ class ZenohBus:
     ) -> None:
         """Publish bytes as they are, with an encoding string (replay, bridges).
 
-        A bytearray payload is recycled for later encodes: the put has copied it into Zenoh's
-        buffers by the time it returns. The publisher of a key is declared on its first use,
-        with ``qos`` or the stream's QoS.
+        A large payload goes out from shared memory (see :class:`_SharedMemory`). A bytearray
+        payload is recycled for later encodes: the put has copied it away by the time it returns.
+        The publisher of a key is declared on its first use, with ``qos`` or the stream's QoS.
         """
-        self._publisher(key, qos).put(payload, encoding=self._encoding(encoding))
+        shared = self.shared_memory.wrap(payload)
+        self._publisher(key, qos).put(payload if shared is None else shared, encoding=self._encoding(encoding))
         if isinstance(payload, bytearray):
             self._pool.give_back(payload)
 

@@ -192,7 +192,7 @@ def _cmd_mcap_info(args: argparse.Namespace) -> int:
 def _cmd_bench_bus(args: argparse.Namespace) -> int:
     from .bench_bus import run_bench
 
-    return run_bench(as_json=args.json, count_large=args.frames, count_small=args.small)
+    return run_bench(as_json=args.json, count_large=args.frames, count_small=args.small, rounds=args.rounds)
 
 
 # -- parser -------------------------------------------------------------------------------------
@@ -323,8 +323,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench_sub = bench.add_subparsers(dest="bench", required=True, metavar="BENCHMARK")
     q = bench_sub.add_parser("bus", help="typed bus vs raw zenoh-python through a router")
     q.add_argument("--json", action="store_true", help="print one JSON object")
-    q.add_argument("--frames", type=int, default=200, help="1.5 MB frames per run (default 200)")
-    q.add_argument("--small", type=int, default=5000, help="64 B messages per run (default 5000)")
+    q.add_argument("--frames", type=int, default=200, help="1.5 MB frames per burst (default 200)")
+    q.add_argument("--small", type=int, default=5000, help="64 B messages per burst (default 5000)")
+    q.add_argument("--rounds", type=int, default=5, help="alternating typed/raw rounds per case (default 5)")
     q.set_defaults(func=_cmd_bench_bus)
 
     for name in SERVICES:

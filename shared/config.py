@@ -82,6 +82,11 @@ class BusSettings(BaseModel):
         default=10.0, ge=0, description="How long a client waits for its router at start (0: fail at once)"
     )
     cell: str = Field(default="c1", description="The work cell's key chunk")
+    shared_memory_mb: int = Field(
+        default=32, ge=0,
+        description="Zenoh shared memory for this process's large payloads (frames, clouds): receivers on the "
+        "same host map them instead of reading a socket; 0: off",
+    )
     tls: TlsSettings | None = Field(
         default_factory=default_tls,
         description="Client certificate for a tls/ router (else $TELEPICK_TLS_CA/_CERT/_KEY)",

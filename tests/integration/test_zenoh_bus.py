@@ -178,3 +178,34 @@ def test_keep_newest_over_the_network_while_the_consumer_is_busy(bus_pair: tuple
             await sub.next(0.05)
 
     asyncio.run(main())
+
+
+@pytest.mark.parametrize("pool_mb", [32, 1, 0])
+def test_large_payloads_from_shared_memory_or_the_plain_way(router_endpoint: str, pool_mb: int) -> None:
+    """Frames go out of the sender's shared-memory pool when it has room; a pool too small for a
+    frame (1 MB for 1.5 MB) or none at all falls back to a plain put. Every way delivers the
+    same frames; small payloads never use the pool."""
+
+    async def main() -> None:
+        a = ZenohBus.open(BusSettings(connect=[router_endpoint], shared_memory_mb=pool_mb))
+        b = ZenohBus.open(BusSettings(connect=[router_endpoint]))
+        try:
+            key = keys.capture_rgbd("c1", "wrist")
+            health_key = keys.health("c1", "t")
+            frames = b.subscribe(key, RGBDFrame)
+            healths = b.subscribe(health_key, Health)
+            a.publish_raw_prepare(key)
+            a.publish_raw_prepare(health_key)
+            assert a.wait_for_matching([key, health_key], timeout_s=5)
+            for i in range(3):
+                a.publish(key, _frame(i))
+                assert await frames.next(10) == _frame(i)
+            a.publish(health_key, _health(1))
+            assert await healths.next(10) == _health(1)
+            used, plain = a.shared_memory.sent, a.shared_memory.fallbacks
+            assert (used, plain) == {32: (3, 0), 1: (0, 3), 0: (0, 0)}[pool_mb]
+        finally:
+            await a.close()
+            await b.close()
+
+    asyncio.run(main())
