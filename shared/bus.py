@@ -13,8 +13,9 @@ Large payloads are put from a Zenoh shared-memory pool of the process (:class:`_
 one copy into pages that stay mapped, where a plain put copies into fresh pages and then again
 into Zenoh's own shared memory. Where a typed 1.5 MB frame still spends more than raw bytes do
 (``telepick bench bus``): encoding copies the arrays into one payload buffer first; decode and
-validation; one wake-up of the loop per hop; and a receiver that holds its last frame while the
-next arrives gets that one copied into freshly faulted pages (375 page faults, ~0.5 ms, here).
+validation; one wake-up of the loop per hop; and in a process that also publishes frames from
+its loop, the copy out of Zenoh in the receive thread lands in freshly faulted pages (375 page
+faults, ~0.5 ms, on this machine; glibc's trim and mmap thresholds do not change it).
 Run between megabyte copies, with cold caches, the Python steps take 3-4x what a
 micro-benchmark says.
 
