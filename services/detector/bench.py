@@ -9,7 +9,7 @@ model's symmetries, found by self-registration: :func:`symmetries`) is below 0.1
 object's diameter. Printed: recall, precision, mean translation/rotation error of the correct
 ones and time per scene for both methods, the paper's Table 1 in form (keypoints on model and
 scene, ISS vs Harris-3D), and with ``--instances N`` the time of a 10-template request shared by
-N worker processes against one.
+N worker processes against one (shared as the service shares it: by cost, ``sharing.deal``).
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ from telepick.transforms import rotation_angle_deg
 from .detector import Detector
 from .keypoints import iss_keypoints
 from .scenes import TwinScene, make_scene
+from .sharing import deal
 from .surface import downsample
 
 __all__ = ["baseline_detect", "mssd", "run_bench", "score", "symmetries"]
@@ -228,6 +229,9 @@ def _templates(names: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     return out
 
 
+SCALE_OUT_REPEATS = 3
+
+
 def _detect_share(args: tuple) -> int:
     """One worker's share of a request: prepare and detect its templates (for --instances)."""
     points, colours, normals, names = args
@@ -291,14 +295,22 @@ def run_bench(*, as_json: bool = False, scenes: int = 4, instances: int = 1, bas
     if instances > 1:
         scene = make_scene(seed=0, objects=5, kind="view")
         names = sorted(catalogue) + sorted(catalogue)[:2]  # a 10-template request
-        timings = {}
-        for n in (1, instances):
-            shares = [names[i::n] for i in range(n)]
-            start = time.perf_counter()
-            with ProcessPoolExecutor(n) as pool:
-                list(pool.map(_detect_share, [(scene.points, scene.colours, scene.normals, s) for s in shares]))
-            timings[n] = time.perf_counter() - start
-        out["scale_out"] = {"templates": len(names), "seconds": timings, "speed_up": timings[1] / timings[instances]}
+        costs = {name: detector.template_cost(all_templates[name][0]) for name in set(names)}
+        # Alternating runs of one and of N instances, the median of each: one run of each
+        # varied 1.1-2.2x on this shared machine.
+        runs: dict[int, list[float]] = {1: [], instances: []}
+        for _ in range(SCALE_OUT_REPEATS):
+            for n in (1, instances):
+                # Shared as the service shares a request (by cost; see sharing.deal).
+                shares = [s for s in deal(names, [f"{i:03d}" for i in range(n)], costs).values() if s]
+                start = time.perf_counter()
+                with ProcessPoolExecutor(n) as pool:
+                    list(pool.map(_detect_share, [(scene.points, scene.colours, scene.normals, s) for s in shares]))
+                runs[n].append(time.perf_counter() - start)
+        timings = {n: float(np.median(t)) for n, t in runs.items()}
+        out["scale_out"] = {"templates": len(names), "seconds": timings, "speed_up": timings[1] / timings[instances],
+                            "runs": runs,
+                            "shares": [sorted(s) for s in deal(names, [f"{i:03d}" for i in range(instances)], costs).values()]}
     if as_json:
         print(json.dumps(out, indent=1))
         return 0

@@ -28,6 +28,7 @@ from .grouping import apply_poses, kabsch
 __all__ = [
     "axis_rotations",
     "batched_icp",
+    "hull_points",
     "initial_poses",
     "rest_rotations",
 ]
@@ -100,6 +101,14 @@ def rest_rotations(points: np.ndarray, *, max_faces: int = 8, min_area_share: fl
     return np.array([_rotation_to(group_normal[g], down) for g in chosen]).reshape(-1, 3, 3)
 
 
+def hull_points(points: np.ndarray) -> np.ndarray:
+    """The vertices of the points' convex hull (all the points where there is no hull)."""
+    try:
+        return points[ConvexHull(points).vertices]
+    except Exception:  # flat, too few or degenerate points: no hull
+        return points
+
+
 def _yaw(angles: np.ndarray) -> np.ndarray:
     c, s = np.cos(angles), np.sin(angles)
     out = np.zeros((len(angles), 3, 3))
@@ -114,8 +123,14 @@ def initial_poses(
     *,
     plane: np.ndarray | None,
     yaws: int,
+    hull: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Candidate ``scene_from_model`` poses (H, 4, 4) of a template on a cluster (module doc)."""
+    """Candidate ``scene_from_model`` poses (H, 4, 4) of a template on a cluster (module doc).
+
+    ``hull`` (the template's convex hull vertices, :func:`hull_points`) is where the lowest
+    point of a posed template is looked for: the same point as among all of them (a linear
+    function's minimum over a point set lies on its hull), in far fewer products.
+    """
     c_centre, c_axes = principal_frame(cluster)
     t_centre, t_axes = principal_frame(template)
     rotations = [c_axes @ s @ t_axes.T for s in axis_rotations()]
@@ -127,7 +142,8 @@ def initial_poses(
         r = np.einsum("ij,yjk,fkl->yfil", align, turns, rests).reshape(-1, 3, 3)
         t0 = c_centre - r @ t_centre
         # Lowest point on the plane: the heights of the posed template along the plane normal.
-        heights = np.einsum("hij,mj->hmi", r, template) @ up  # (H, M)
+        lowest = template if hull is None else hull
+        heights = np.einsum("hij,mj->hmi", r, lowest) @ up  # (H, M)
         lift = heights.min(axis=1) + t0 @ up + offset
         rotations += list(r)
         translations += list(t0 - lift[:, None] * up)

@@ -130,6 +130,12 @@ def _interpolate(value: np.ndarray, bins: int, *, circular: bool = False) -> tup
     return lower, np.minimum(lower + 1, bins - 1), value - lower
 
 
+def _corners(value: np.ndarray, bins: int, *, circular: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_interpolate` as ``(n, 2)`` bins (lower, upper) and their weights."""
+    lower, upper, frac = _interpolate(value, bins, circular=circular)
+    return np.stack([lower, upper], axis=1), np.stack([1.0 - frac, frac], axis=1)
+
+
 def shot_descriptors(
     points: np.ndarray,
     normals: np.ndarray,
@@ -144,7 +150,7 @@ def shot_descriptors(
     frame_radius_m: float | None = None,
     keypoint_normals: np.ndarray | None = None,
     min_normal_cos: float | None = None,
-    chunk: int = 400_000,
+    chunk: int = 65_536,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(descriptors, frames)``: (K, 1344) colour SHOT with ``lab`` colours, else (K, 352) SHOT.
 
@@ -174,37 +180,34 @@ def shot_descriptors(
     out = np.zeros(k * length)
     for start in range(0, len(owner), chunk):
         o, i = owner[start : start + chunk], index[start : start + chunk]
-        local = np.einsum("nij,nj->ni", frames[o], points[i] - keypoints[o])
-        distance = np.linalg.norm(local, axis=1)
-        # Spatial coordinates in bin units.
+        frame = frames[o]
+        local = np.einsum("nij,nj->ni", frame, points[i] - keypoints[o])
+        distance = np.sqrt(np.einsum("ni,ni->n", local, local))
+        # Spatial coordinates in bin units; each neighbour's 8 (azimuth, elevation, radius)
+        # corners with their weights, as (n, 2, 2, 2) outer products.
         azimuth = (np.arctan2(local[:, 1], local[:, 0]) + np.pi) / (2 * np.pi / AZIMUTH) - 0.5
         elevation = (np.arcsin(np.clip(local[:, 2] / np.maximum(distance, 1e-12), -1, 1)) + np.pi / 2) / (np.pi / ELEVATION) - 0.5
         radial = distance / radius_m * RADIAL - 0.5
-        a0, a1, fa = _interpolate(azimuth, AZIMUTH, circular=True)
-        e0, e1, fe = _interpolate(elevation, ELEVATION)
-        r0, r1, fr = _interpolate(radial, RADIAL)
-        spatial, spatial_w = [], []
-        for a, wa in ((a0, 1 - fa), (a1, fa)):
-            for e, we in ((e0, 1 - fe), (e1, fe)):
-                for r, wr in ((r0, 1 - fr), (r1, fr)):
-                    spatial.append((a * ELEVATION + e) * RADIAL + r)
-                    spatial_w.append(wa * we * wr)
-        spatial_index = np.stack(spatial, axis=1)  # (n, 8)
-        spatial_weight = np.stack(spatial_w, axis=1)
-        base = o[:, None] * length
+        a, wa = _corners(azimuth, AZIMUTH, circular=True)
+        e, we = _corners(elevation, ELEVATION)
+        r, wr = _corners(radial, RADIAL)
+        spatial_index = ((a[:, :, None, None] * ELEVATION + e[:, None, :, None]) * RADIAL + r[:, None, None, :]).reshape(-1, 8)
+        spatial_weight = (wa[:, :, None, None] * we[:, None, :, None] * wr[:, None, None, :]).reshape(-1, 8)
+        # Pairs come grouped by keypoint: each chunk fills its own keypoints' rows of ``out``.
+        low, high = int(o.min()), int(o.max()) + 1
+        rows = out[low * length : high * length]
+        base = (o - low) * length
         # Shape: cos between the neighbour's normal and the frame's z, 11 bins over [-1, 1].
-        cosine = np.einsum("ni,ni->n", normals[i], frames[o, 2])
-        c0, c1, fc = _interpolate((cosine + 1.0) / 2.0 * SHAPE_BINS - 0.5, SHAPE_BINS)
-        for c, wc in ((c0, 1 - fc), (c1, fc)):
-            flat = base + spatial_index * SHAPE_BINS + c[:, None]
-            out += np.bincount(flat.ravel(), (spatial_weight * wc[:, None]).ravel(), minlength=len(out))
+        cosine = np.einsum("ni,ni->n", normals[i], frame[:, 2])
+        c, wc = _corners((cosine + 1.0) / 2.0 * SHAPE_BINS - 0.5, SHAPE_BINS)
+        flat = (base[:, None] + spatial_index * SHAPE_BINS)[:, :, None] + c[:, None, :]
+        rows += np.bincount(flat.ravel(), (spatial_weight[:, :, None] * wc[:, None, :]).ravel(), minlength=len(rows))
         if colour:
             delta = np.abs(lab[i] - keypoint_lab[o])
             distance_c = np.clip(delta[:, 0] / 100.0 + delta[:, 1] / 254.0 + delta[:, 2] / 254.0, 0.0, 1.0)
-            h0, h1, fh = _interpolate(distance_c * COLOUR_BINS - 0.5, COLOUR_BINS)
-            for h, wh in ((h0, 1 - fh), (h1, fh)):
-                flat = base + SHOT_LENGTH + spatial_index * COLOUR_BINS + h[:, None]
-                out += np.bincount(flat.ravel(), (spatial_weight * wh[:, None]).ravel(), minlength=len(out))
+            h, wh = _corners(distance_c * COLOUR_BINS - 0.5, COLOUR_BINS)
+            flat = (base[:, None] + SHOT_LENGTH + spatial_index * COLOUR_BINS)[:, :, None] + h[:, None, :]
+            rows += np.bincount(flat.ravel(), (spatial_weight[:, :, None] * wh[:, None, :]).ravel(), minlength=len(rows))
     descriptors = out.reshape(k, length)
     norm = np.linalg.norm(descriptors, axis=1, keepdims=True)
     descriptors /= np.where(norm > 0, norm, 1.0)

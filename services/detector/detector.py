@@ -41,10 +41,18 @@ from telepick.fusion.preprocess import query_workers
 from telepick.fusion.register import ColouredICP, Scale
 from telepick.objectdb.segment import euclidean_clusters, fit_plane_ransac
 
-from .clusters import batched_icp, initial_poses, rest_rotations
+from .arrays import unique_ints, unique_sorted
+from .clusters import batched_icp, hull_points, initial_poses, rest_rotations
 from .config import DetectionConfig
-from .descriptors import azimuth_invariant, rgb_to_lab, shape_part, shot_descriptors
-from .grouping import consensus_poses, grid_peaks, match_knn, normal_pose_votes
+from .descriptors import (
+    SHOT_COLOUR_LENGTH,
+    SHOT_LENGTH,
+    azimuth_invariant,
+    rgb_to_lab,
+    shape_part,
+    shot_descriptors,
+)
+from .grouping import consensus_poses, grid_peaks, match_knn, normal_poses, normal_votes
 from .keypoints import harris3d
 from .surface import downsample, surface_normals
 from .threads import blas_threads
@@ -52,13 +60,25 @@ from .threads import blas_threads
 __all__ = ["Detector", "Found", "PreparedScene", "PreparedTemplate", "grid_subsample"]
 
 
+# Template costs in units of one working point's detection (see Detector.template_cost).
+DETECT_FIXED = 600.0
+PREPARE_FACTOR = 0.65
+
+
 def grid_subsample(points: np.ndarray, spacing_m: float) -> np.ndarray:
     """Indices of one point per occupied cell of a ``spacing_m`` grid (the first one)."""
     if spacing_m <= 0 or len(points) == 0:
         return np.arange(len(points))
     cells = np.floor(points / spacing_m).astype(np.int64)
-    _, first = np.unique(cells, axis=0, return_index=True)
-    return np.sort(first)
+    cells -= cells.min(axis=0)
+    dims = cells.max(axis=0) + 1
+    if float(np.prod(dims.astype(np.float64))) >= 2.0**62:  # too many cells for one int64 key
+        _, first = np.unique(cells, axis=0, return_index=True)
+        return np.sort(first)
+    keys = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]  # one int per cell
+    order = np.argsort(keys, kind="stable")
+    _, first = unique_sorted(keys[order], return_index=True)
+    return np.sort(order[first])
 
 
 @dataclass(frozen=True)
@@ -207,6 +227,24 @@ class Detector:
             descriptors, centre, cloud.points.min(axis=0), cloud.points.max(axis=0), diameter, radius,
             frame_radius, tree, np.sort(sparse), rests, fine, alternatives=alternatives,
         )  # fmt: skip
+
+    def template_cost(self, points: np.ndarray) -> float:
+        """Relative work of one template in a request (for sharing requests by cost, not count).
+
+        Measured on the twin's parts (8 templates, 0.5-3k working points, four scenes, CPU
+        time): detecting one costs about ``DETECT_FIXED + M`` (``M`` its points at the working
+        voxel; the scene's descriptors apart) and preparing it about ``PREPARE_FACTOR * M *
+        (support / 2 cm)^2`` (a descriptor at every point, each over its support's
+        neighbours); both are counted, as a first request pays both. Within 25% of the
+        measured times for 7 of the 8 parts. Cheap: one down-sampling, no normals.
+        """
+        points = np.asarray(points, dtype=np.float64)
+        if len(points) == 0:
+            return DETECT_FIXED
+        cloud = downsample(points, self.config.voxel_m)
+        m = len(cloud.points)
+        radius, _ = self._radii(float(np.linalg.norm(cloud.points.max(axis=0) - cloud.points.min(axis=0))))
+        return float(DETECT_FIXED + m + PREPARE_FACTOR * m * (radius / 0.02) ** 2)
 
     @_blas
     def prepare_scene(
@@ -364,9 +402,7 @@ class Detector:
         s_points, s_normals = scene.points[at], scene.normals[at]
         t_points, t_normals = template.keypoints[t_idx], template.keypoint_normals[t_idx]
         # Hough voting for the reference point (the frames' x swept about their normal).
-        poses, votes = normal_pose_votes(
-            s_points, s_normals, t_points, t_normals, template.reference, steps=c.rotation_steps
-        )
+        votes = normal_votes(s_points, s_normals, t_points, t_normals, template.reference, steps=c.rotation_steps)
         owners = np.repeat(np.arange(len(s_idx)), c.rotation_steps)
         peaks = grid_peaks(
             votes, owners, bin_m=c.hough_bin_factor * template.diameter_m, min_votes=c.min_votes,
@@ -377,14 +413,15 @@ class Detector:
         # Coarse poses of every peak first: (peak, support, pose, the one-object cluster it lies on).
         coarse: list[tuple[int, float, np.ndarray, int]] = []
         for peak, members in enumerate(peaks):
-            corr = np.unique(owners[members])
+            corr = unique_ints(owners[members])
             if len(members) > c.max_hypotheses:
                 members = rng.choice(members, c.max_hypotheses, replace=False)
             if len(corr) > c.max_checks:
                 corr = rng.choice(corr, c.max_checks, replace=False)
             # Pose per peak: the distinct poses most of its correspondences agree with.
+            poses = normal_poses(s_points, s_normals, t_points, t_normals, members, steps=c.rotation_steps)
             candidates = consensus_poses(
-                poses[members], s_points[corr], t_points[corr], inlier_m=inlier, count=c.poses_per_cluster
+                poses, s_points[corr], t_points[corr], inlier_m=inlier, count=c.poses_per_cluster
             )
             # Ranked by how much of the model the scene supports (cheap, on a few hundred points).
             ranked = sorted(
@@ -452,7 +489,7 @@ class Detector:
             cluster = scene.points[pick]
             poses = initial_poses(
                 cluster, template.points, template.rests if template.rests is not None else np.zeros((0, 3, 3)),
-                plane=scene.plane, yaws=c.cluster_yaws,
+                plane=scene.plane, yaws=c.cluster_yaws, hull=self._hull(template),
             )  # fmt: skip
             poses, share = batched_icp(
                 poses, cluster, template.tree, template.points,
@@ -499,7 +536,7 @@ class Detector:
                 if shared > self.config.max_overlap:
                     continue
             kept.append(candidate)
-            claimed = np.union1d(claimed, candidate.support)
+            claimed = unique_ints(np.r_[claimed, candidate.support])
         return kept
 
     # Private interface ----------------------------------------------------------------------
@@ -531,32 +568,54 @@ class Detector:
             keypoint_normals=normals[keypoints], min_normal_cos=c.facing_cos,
         )  # fmt: skip
 
-    def scene_descriptors(self, scene: PreparedScene, radius_m: float, frame_radius_m: float) -> np.ndarray:
-        """The scene keypoints' raw descriptors at these supports (computed once per scene)."""
+    def scene_descriptors(
+        self, scene: PreparedScene, radius_m: float, frame_radius_m: float, *, colour: bool | None = None
+    ) -> np.ndarray:
+        """The scene keypoints' raw descriptors at these supports (computed once per scene).
+
+        ``colour`` None: colour SHOT where the scene has colours (and colour is on); False: SHOT
+        alone, taken from colour SHOT already made at these supports, else made without the
+        colour histograms (what a template without colours is compared with: the colour half
+        is most of the work).
+        """
+        can = scene.colours is not None and self.config.colour
+        colour = can if colour is None else (colour and can)
         key = (round(radius_m, 6), round(frame_radius_m, 6))
-        if key not in scene.cache:
-            lab = rgb_to_lab(scene.colours) if (scene.colours is not None and self.config.colour) else None
-            scene.cache[key] = self._shot(
-                scene.points, scene.normals, lab, scene.tree, scene.keypoints, radius_m, frame_radius_m
+        if colour or key in scene.cache:
+            if key not in scene.cache:
+                lab = rgb_to_lab(scene.colours)
+                scene.cache[key] = self._shot(
+                    scene.points, scene.normals, lab, scene.tree, scene.keypoints, radius_m, frame_radius_m
+                )[0]
+            out = scene.cache[key]
+            return out if colour or out.shape[1] == SHOT_LENGTH else shape_part(out)
+        shape_key = ("shape", *key)
+        if shape_key not in scene.cache:
+            scene.cache[shape_key] = self._shot(
+                scene.points, scene.normals, None, scene.tree, scene.keypoints, radius_m, frame_radius_m
             )[0]
-        return scene.cache[key]
+        return scene.cache[shape_key]
 
     def _comparable(self, scene: PreparedScene, template: PreparedTemplate) -> tuple[np.ndarray, np.ndarray]:
-        """Both as colour SHOT when both have colour, else both as SHOT (then x-invariant)."""
-        key = ("comparable", template.radius_m, template.frame_radius_m, template.descriptors.shape[1])
+        """Both as colour SHOT when both have colour, else both as SHOT (then x-invariant);
+        the scene's kept per supports and width, the template's per template."""
+        colour = template.descriptors.shape[1] == SHOT_COLOUR_LENGTH and scene_width(scene, self.config) == SHOT_COLOUR_LENGTH
+        key = ("comparable", template.radius_m, template.frame_radius_m, colour)
         s = scene.cache.get(key)
         if s is None:
-            s = self.scene_descriptors(scene, template.radius_m, template.frame_radius_m)
-            if s.shape[1] > template.descriptors.shape[1]:
-                s = shape_part(s)
+            s = self.scene_descriptors(scene, template.radius_m, template.frame_radius_m, colour=colour)
             if self.config.azimuth_invariant:
                 s = azimuth_invariant(s)
             scene.cache[key] = s
-        t = template.descriptors
-        if t.shape[1] > scene_width(scene, self.config):
-            t = shape_part(t)
-        if self.config.azimuth_invariant:
-            t = azimuth_invariant(t)
+        t_key = ("comparable", colour, self.config.azimuth_invariant)
+        t = template.cache.get(t_key)
+        if t is None:
+            t = template.descriptors
+            if t.shape[1] > SHOT_LENGTH and not colour:
+                t = shape_part(t)
+            if self.config.azimuth_invariant:
+                t = azimuth_invariant(t)
+            template.cache[t_key] = t
         return s, t
 
     def _coarse_fitness(
@@ -607,6 +666,14 @@ class Detector:
         margin = self.config.crop_margin_m
         inside = np.all((local >= template.bbox_min - margin) & (local <= template.bbox_max + margin), axis=1)
         return np.flatnonzero(inside)
+
+    @staticmethod
+    def _hull(template: PreparedTemplate) -> np.ndarray:
+        """The template's convex hull vertices (found once)."""
+        hull = template.cache.get("hull")
+        if hull is None:
+            hull = template.cache["hull"] = hull_points(template.points)
+        return hull
 
     @staticmethod
     def _fine_tree(template: PreparedTemplate) -> cKDTree:
@@ -712,7 +779,7 @@ class Detector:
         violation = inside / max(inliers, 1)
         if violation > c.max_violation:
             return None
-        support = np.unique(index[supported])
+        support = unique_ints(index[supported])
         cluster, coverage, explained = -1, 0.0, 0.0
         if scene.labels is not None and len(support):
             owners = scene.labels[support]

@@ -24,6 +24,8 @@ from scipy.spatial import cKDTree
 
 from telepick.transforms import rotation_angle_deg
 
+from .arrays import unique_ints, unique_sorted
+
 __all__ = [
     "Cluster",
     "apply_poses",
@@ -35,6 +37,8 @@ __all__ = [
     "match_descriptors",
     "match_knn",
     "normal_pose_votes",
+    "normal_poses",
+    "normal_votes",
     "pose_of_cluster",
 ]
 
@@ -283,20 +287,59 @@ def normal_pose_votes(
     the normals and tries ``steps`` turns. Each pose votes where it puts the template's
     reference point (the Hough vote of Tombari & Di Stefano with the frame's unstable ``x`` axis
     swept instead of trusted), so the votes of one instance meet at its reference point.
-    Vote ``i * steps + j`` is correspondence ``i``'s ``j``-th turn.
+    Vote ``i * steps + j`` is correspondence ``i``'s ``j``-th turn. (The detector takes the
+    votes alone, :func:`normal_votes`, and the poses of a peak's votes, :func:`normal_poses`.)
     """
     n = len(scene_points)
-    align = _align_vectors(template_normals, scene_normals)  # (n, 3, 3)
-    angles = np.tile(np.arange(steps) * (2.0 * np.pi / steps), n)
-    axes = np.repeat(scene_normals, steps, axis=0)
-    rotations = np.einsum("nij,njk->nik", _about(axes, angles), np.repeat(align, steps, axis=0))
-    translations = np.repeat(scene_points, steps, axis=0) - np.einsum(
-        "nij,nj->ni", rotations, np.repeat(template_points, steps, axis=0)
-    )
-    poses = np.tile(np.eye(4), (n * steps, 1, 1))
-    poses[:, :3, :3], poses[:, :3, 3] = rotations, translations
-    votes = rotations @ reference + translations
+    poses = normal_poses(scene_points, scene_normals, template_points, template_normals, np.arange(n * steps), steps=steps)
+    votes = normal_votes(scene_points, scene_normals, template_points, template_normals, reference, steps=steps)
     return poses, votes
+
+
+def normal_votes(
+    scene_points: np.ndarray,
+    scene_normals: np.ndarray,
+    template_points: np.ndarray,
+    template_normals: np.ndarray,
+    reference: np.ndarray,
+    *,
+    steps: int,
+) -> np.ndarray:
+    """The votes ``(n * steps, 3)`` of :func:`normal_pose_votes` without its poses.
+
+    Vote ``(i, j)`` is ``R_ij (c - p_m) + p_s`` with ``R_ij`` the ``j``-th turn about the scene
+    normal after the normals' alignment: the aligned offset turned by Rodrigues' formula, no
+    rotation matrix per vote (most votes fall outside every peak; only a peak's poses are made).
+    """
+    n = len(scene_points)
+    offset = np.einsum("nij,nj->ni", _align_vectors(template_normals, scene_normals), reference - template_points)
+    angles = np.arange(steps) * (2.0 * np.pi / steps)
+    c, s = np.cos(angles)[None, :, None], np.sin(angles)[None, :, None]
+    axis = scene_normals
+    along = axis * np.einsum("ni,ni->n", axis, offset)[:, None]
+    votes = (offset - along)[:, None] * c + np.cross(axis, offset)[:, None] * s + (along + scene_points)[:, None]
+    return votes.reshape(n * steps, 3)
+
+
+def normal_poses(
+    scene_points: np.ndarray,
+    scene_normals: np.ndarray,
+    template_points: np.ndarray,
+    template_normals: np.ndarray,
+    which: np.ndarray,
+    *,
+    steps: int,
+) -> np.ndarray:
+    """The poses ``(len(which), 4, 4)`` of votes ``which`` (flat ``i * steps + j``, see
+    :func:`normal_pose_votes`)."""
+    which = np.asarray(which, dtype=np.int64)
+    i, j = which // steps, which % steps
+    align = _align_vectors(template_normals[i], scene_normals[i])
+    rotations = np.einsum("nij,njk->nik", _about(scene_normals[i], j * (2.0 * np.pi / steps)), align)
+    poses = np.tile(np.eye(4), (len(which), 1, 1))
+    poses[:, :3, :3] = rotations
+    poses[:, :3, 3] = scene_points[i] - np.einsum("nij,nj->ni", rotations, template_points[i])
+    return poses
 
 
 def grid_peaks(votes: np.ndarray, owners: np.ndarray, *, bin_m: float, min_votes: int, max_peaks: int) -> list[np.ndarray]:
@@ -304,7 +347,7 @@ def grid_peaks(votes: np.ndarray, owners: np.ndarray, *, bin_m: float, min_votes
 
     A block's strength is the number of distinct ``owners`` (correspondences) that voted in it,
     so one correspondence's swept turns count once. Peaks are taken strongest first; the bins of
-    a taken block are spent.
+    a taken block are spent. Each peak is its votes' indices, ascending.
     """
     if len(votes) == 0:
         return []
@@ -314,9 +357,9 @@ def grid_peaks(votes: np.ndarray, owners: np.ndarray, *, bin_m: float, min_votes
     flat = ((cells[:, 0] + 1) * dims[1] + cells[:, 1] + 1) * dims[2] + cells[:, 2] + 1
     # One vote per (cell, owner).
     span = int(owners.max()) + 1
-    pair_code = np.unique(flat * span + owners)
+    pair_code = unique_ints(flat * span + owners)  # sorted: by cell, then owner
     pair_cell = pair_code // span
-    keys, counts = np.unique(pair_cell, return_counts=True)
+    keys, pair_start, counts = unique_sorted(pair_cell, return_index=True, return_counts=True)
     offsets = np.array([(a * dims[1] + b) * dims[2] + c for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)])
     neighbour = keys[:, None] + offsets[None]
     at = np.searchsorted(keys, neighbour)
@@ -326,8 +369,15 @@ def grid_peaks(votes: np.ndarray, owners: np.ndarray, *, bin_m: float, min_votes
     spent = np.zeros(len(keys), dtype=bool)
     order = np.argsort(-block, kind="stable")
     peaks: list[np.ndarray] = []
+    # The votes grouped by cell (each cell's votes a slice, ascending within it).
     vote_key = np.searchsorted(keys, flat)
-    pair_key = np.searchsorted(keys, pair_cell)
+    by_cell = np.argsort(vote_key, kind="stable")
+    vote_start = np.searchsorted(vote_key[by_cell], np.arange(len(keys) + 1))
+    pair_start = np.r_[pair_start, len(pair_code)]
+
+    def gather(live: np.ndarray, start: np.ndarray, values: np.ndarray) -> np.ndarray:
+        return np.concatenate([values[start[k] : start[k + 1]] for k in live]) if len(live) else values[:0]
+
     for peak in order:
         if len(peaks) >= max_peaks or block[peak] < min_votes:
             break
@@ -335,10 +385,10 @@ def grid_peaks(votes: np.ndarray, owners: np.ndarray, *, bin_m: float, min_votes
             continue
         cells_here = at[peak][present[peak]]
         live = cells_here[~spent[cells_here]]
-        if np.unique(pair_code[np.isin(pair_key, live)] % span).size < min_votes:
+        if unique_ints(gather(live, pair_start, pair_code) % span).size < min_votes:
             continue
         spent[cells_here] = True
-        peaks.append(np.flatnonzero(np.isin(vote_key, live)))
+        peaks.append(np.sort(gather(live, vote_start, by_cell)))
     return peaks
 
 

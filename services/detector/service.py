@@ -10,15 +10,17 @@
 | ``detector/worker/<instance>`` | liveliness token | this instance is up and takes shares |
 | ``detector/share/<instance>`` | DetectRequest -> Detections | queryable: one share of a request |
 
-Scale-out: the instance that gets a request (a new model, an ``initialize``) is its
-coordinator. It finds the live instances through their worker tokens, deals the request's
-templates out round-robin (sorted names, sorted instances, itself included), sends each peer its
-share and works on its own meanwhile. A peer's reply holds its share's per-template instances
-before conflicts between templates are settled; the coordinator re-verifies each of them on its
-own copy of the scene (deterministic: the same scene, template and pose give the same instance)
-and settles all conflicts at once, so the merged result is the same as one instance's. A peer
-whose token disappears, whose reply is an error or that does not answer within
-``share_timeout_s`` has its share redone by the coordinator.
+Scale-out: the instance that gets a request (a new model, an ``initialize``) is its coordinator.
+It finds the live instances through their worker tokens, deals the request's templates out by
+cost (each template's ``Detector.template_cost``, from its size and descriptor support: the
+dearest first, each to the instance with the least work so far; sorted names, sorted instances,
+itself included), sends each peer its share and works on its own meanwhile. A peer's reply holds
+its share's per-template instances before conflicts between templates are settled; the
+coordinator re-verifies each of them on its own copy of the scene (deterministic: the same
+scene, template and pose give the same instance) and settles all conflicts at once, so the
+merged result is the same as one instance's. A peer whose token disappears, whose reply is an
+error or that does not answer within ``share_timeout_s`` has its share redone by the
+coordinator.
 
 Only the leader (the first live instance by name) acts on a new model or answers
 ``initialize``; every instance keeps the latest published Detections and answers queries for
@@ -47,22 +49,13 @@ from telepick.messages.objectdb import ObjectChange, ObjectList
 
 from .config import DetectorSettings
 from .detector import Detector, Found, PreparedScene, PreparedTemplate
+from .sharing import deal
 
 __all__ = ["Settings", "deal", "run", "to_detections"]
 
 Settings = DetectorSettings
 
 log = logging.getLogger("telepick.detector")
-
-
-
-def deal(names: list[str], instances: list[str]) -> dict[str, list[str]]:
-    """Templates dealt round-robin: sorted names to sorted instances (deterministic)."""
-    order = sorted(set(instances))
-    shares: dict[str, list[str]] = {i: [] for i in order}
-    for n, name in enumerate(sorted(names)):
-        shares[order[n % len(order)]].append(name)
-    return shares
 
 
 def to_detections(found: list, *, stamp_nanos: int, model_stamp_nanos: int, frame_id: str) -> Detections:
@@ -110,10 +103,25 @@ async def run(settings: Settings, bus: Bus) -> None:
     lock = asyncio.Lock()
     timeout = settings.scale_out.share_timeout_s
 
+    costs: dict[str, float] = {}  # relative work per template (Detector.template_cost), kept until it changes
+    fetched: dict[str, ObjectTemplate] = {}  # templates fetched to cost them, until prepared
+
     async def fetch(name: str) -> ObjectTemplate:
+        if name in fetched:
+            return fetched[name]
         async for template in bus.query(keys.objectdb_object(cell, name), ObjectTemplate, timeout_s=10.0):
             return template
         raise InputError(f"the object library has no template {name!r}")
+
+    async def costs_of(names: list[str]) -> dict[str, float]:
+        """Each template's cost (fetched once; a template the library lacks costs 1)."""
+        for name in sorted(set(names) - costs.keys()):
+            try:
+                template = fetched[name] = await fetch(name)
+            except (InputError, QueryError):
+                continue  # its share fails where it is prepared, as it would have
+            costs[name] = await asyncio.to_thread(detector.template_cost, np.asarray(template.points))
+        return {name: costs.get(name, 1.0) for name in names}
 
     async def library_names() -> list[str]:
         async for listing in bus.query(keys.objectdb_list(cell), ObjectList, timeout_s=5.0):
@@ -130,6 +138,8 @@ async def run(settings: Settings, bus: Bus) -> None:
             if name not in store:
                 template = await fetch(name)
                 store[name] = await asyncio.to_thread(_prepare, detector, template, describe)
+                if name in prepared:
+                    fetched.pop(name, None)  # prepared in full: nothing else needs it
             out.append(store[name])
         return out
 
@@ -179,7 +189,7 @@ async def run(settings: Settings, bus: Bus) -> None:
             if not names:
                 raise InputError("the object library has no templates to search for")
             peers = [k.rsplit("/", 1)[-1] for k in await bus.alive(keys.detector_worker(cell), timeout_s=settings.scale_out.discovery_timeout_s)]
-            shares = deal(names, [*peers, me])
+            shares = deal(names, [*peers, me], await costs_of(names) if set(peers) - {me} else None)
             request_id = uuid.uuid4().hex
             remote = {
                 peer: asyncio.ensure_future(
@@ -258,6 +268,8 @@ async def run(settings: Settings, bus: Bus) -> None:
         async for change in bus.subscribe(keys.objectdb_change(cell), ObjectChange):
             prepared.pop(change.name, None)
             light.pop(change.name, None)
+            costs.pop(change.name, None)
+            fetched.pop(change.name, None)
 
     tokens: list = [
         bus.serve(keys.detector_initialize(cell), on_initialize),

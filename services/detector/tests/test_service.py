@@ -90,6 +90,24 @@ def test_deal_is_round_robin_and_deterministic() -> None:
     assert deal(["a"], ["x", "x"]) == {"x": ["a"]}
 
 
+def test_deal_balances_costs() -> None:
+    # Round-robin would give x = a, c (5 + 3) and y = b, d (1 + 3); by cost the dear one is alone.
+    costs = {"a": 5.0, "b": 1.0, "c": 3.0, "d": 3.0}
+    assert deal(list(costs), ["y", "x"], costs) == {"x": ["a", "b"], "y": ["c", "d"]}
+    assert deal(list(costs), ["y", "x"], costs) == deal(list(reversed(costs)), ["x", "y"], dict(costs))
+    # Duplicates are dealt one by one; names without a cost count 1.
+    assert deal(["a", "a", "e"], ["x", "y"], {"a": 2.0}) == {"x": ["a", "e"], "y": ["a"]}
+
+
+def test_template_cost_grows_with_size_and_support() -> None:
+    detector = Detector()
+    rng = np.random.default_rng(0)
+    small = rng.uniform(-0.03, 0.03, (4000, 3))
+    large = rng.uniform(-0.07, 0.07, (4000, 3))  # more working points and a larger support
+    assert 0 < detector.template_cost(small) < detector.template_cost(large)
+    assert detector.template_cost(np.zeros((0, 3))) > 0
+
+
 def test_a_new_model_is_detected_and_the_latest_answers_queries(tmp_path: Path, data) -> None:  # noqa: ANN001
     templates, cloud, truth, reference = data
 
@@ -141,7 +159,8 @@ def test_two_instances_share_a_request_and_a_dying_one_is_redone(tmp_path: Path,
 
         bus.serve(keys.detector_share(CELL, "c"), dying)
         [merged] = [m async for m in bus.query(keys.detector_initialize(CELL), Detections, payload=_request(cloud), timeout_s=120)]
-        assert shares == [deal(NAMES, ["a", "b", "c"])["c"]] and shares[0]
+        costs = {n: Detector(_settings("a").detection).template_cost(np.asarray(t.points)) for n, t in templates.items()}
+        assert shares == [deal(NAMES, ["a", "b", "c"], costs)["c"]] and shares[0]
         _same(merged, reference)
         for task in (a, b, library):
             task.cancel()
