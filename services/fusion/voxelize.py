@@ -26,20 +26,26 @@ def voxel_down_sample(cloud: Cloud, voxel_m: float) -> Cloud:
     """
     if len(cloud) == 0:
         return cloud
-    _, inverse, counts = np.unique(voxel_keys(cloud.points, voxel_m), return_inverse=True, return_counts=True)
-    n = len(counts)
-    weight = 1.0 / counts
+    keys = voxel_keys(cloud.points, voxel_m)
+    # Runs first: consecutive points of a back-projected image row mostly share a voxel, so
+    # summing each run (one linear pass) leaves several times fewer keys to sort.
+    starts = np.flatnonzero(np.concatenate(([True], keys[1:] != keys[:-1])))
+    run_counts = np.diff(np.append(starts, len(keys)))
+    _, inverse = np.unique(keys[starts], return_inverse=True)
+    n = int(inverse.max()) + 1
+    weight = 1.0 / np.bincount(inverse, run_counts, minlength=n)
 
     def mean(values: np.ndarray) -> np.ndarray:
+        runs = np.add.reduceat(values, starts, axis=0, dtype=np.float64)
         out = np.empty((n, values.shape[1]))
         for axis in range(values.shape[1]):
-            out[:, axis] = np.bincount(inverse, values[:, axis], minlength=n) * weight
+            out[:, axis] = np.bincount(inverse, runs[:, axis], minlength=n) * weight
         return out
 
     points = mean(cloud.points)
     colours = None
     if cloud.colours is not None:
-        colours = np.clip(np.rint(mean(cloud.colours.astype(np.float64))), 0, 255).astype(np.uint8)
+        colours = np.clip(np.rint(mean(cloud.colours)), 0, 255).astype(np.uint8)
     normals = None
     if cloud.normals is not None:
         normals = mean(cloud.normals)

@@ -14,7 +14,7 @@ from telepick.fusion.metrics import rpe_from_trajectories
 from telepick.fusion.model import Model
 from telepick.fusion.preprocess import pass_through, points_from_rgbd, radius_outlier_removal
 from telepick.fusion.register import se3_exp
-from telepick.fusion.voxelize import voxel_down_sample
+from telepick.fusion.voxelize import voxel_down_sample, voxel_keys
 from telepick.messages import CameraIntrinsics, RGBDFrame
 
 
@@ -159,3 +159,20 @@ def test_a_still_camera_does_not_grow_the_model(kitchen) -> None:
     )
     assert moved_stats.ok and not moved_stats.path.endswith(">still")
     assert moved_stats.model_points > stats[-1].model_points
+
+
+def test_voxel_runs_give_the_same_voxels_as_a_plain_sort() -> None:
+    """Summing runs of consecutive points first must not change any voxel's mean."""
+    rng = np.random.default_rng(8)
+    rows = np.repeat(np.arange(200), 150) * 0.002
+    cols = np.tile(np.arange(150), 200) * 0.002
+    points = np.column_stack([cols, rows, 0.5 + rng.normal(0, 1e-3, rows.size)])  # image order: long runs
+    colours = rng.integers(0, 256, (len(points), 3)).astype(np.uint8)
+    for cloud in (Cloud(points, colours), Cloud(points[rng.permutation(len(points))], None)):
+        down = voxel_down_sample(cloud, 0.01)
+        _, inverse, counts = np.unique(voxel_keys(cloud.points, 0.01), return_inverse=True, return_counts=True)
+        expected = np.stack([np.bincount(inverse, cloud.points[:, a]) / counts for a in range(3)], axis=1)
+        np.testing.assert_allclose(down.points, expected, atol=1e-12)  # both in sorted-key order
+        if cloud.colours is not None:
+            mean = np.stack([np.bincount(inverse, cloud.colours[:, a].astype(float)) / counts for a in range(3)], 1)
+            np.testing.assert_array_equal(down.colours, np.clip(np.rint(mean), 0, 255).astype(np.uint8))
