@@ -232,14 +232,17 @@ def _templates(names: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
 SCALE_OUT_REPEATS = 3
 
 
-def _detect_share(args: tuple) -> int:
-    """One worker's share of a request: prepare and detect its templates (for --instances)."""
+def _detect_share(args: tuple) -> float:
+    """One worker's share of a request: prepare and detect its templates (for --instances);
+    the CPU time it took."""
+    start = time.process_time()
     points, colours, normals, names = args
     detector = Detector()
     scene = detector.prepare_scene(points, colours=colours, normals=normals)
     templates = _templates(sorted(set(names)))
     prepared = [detector.prepare_template(n, *templates[n][:1], normals=templates[n][1]) for n in names]
-    return len(detector.detect(scene, prepared))
+    detector.detect(scene, prepared)
+    return time.process_time() - start
 
 
 def run_bench(*, as_json: bool = False, scenes: int = 4, instances: int = 1, baseline: bool = True) -> int:
@@ -297,19 +300,24 @@ def run_bench(*, as_json: bool = False, scenes: int = 4, instances: int = 1, bas
         names = sorted(catalogue) + sorted(catalogue)[:2]  # a 10-template request
         costs = {name: detector.template_cost(all_templates[name][0]) for name in set(names)}
         # Alternating runs of one and of N instances, the median of each: one run of each
-        # varied 1.1-2.2x on this shared machine.
+        # varied 1.1-2.2x on this shared machine. The CPU figure is what the split itself
+        # allows (one instance's CPU time over the longest share's): a neighbour's load on a
+        # shared machine moves it far less than the wall clock.
         runs: dict[int, list[float]] = {1: [], instances: []}
+        cpu: dict[int, list[float]] = {1: [], instances: []}
         for _ in range(SCALE_OUT_REPEATS):
             for n in (1, instances):
                 # Shared as the service shares a request (by cost; see sharing.deal).
                 shares = [s for s in deal(names, [f"{i:03d}" for i in range(n)], costs).values() if s]
                 start = time.perf_counter()
                 with ProcessPoolExecutor(n) as pool:
-                    list(pool.map(_detect_share, [(scene.points, scene.colours, scene.normals, s) for s in shares]))
+                    used = list(pool.map(_detect_share, [(scene.points, scene.colours, scene.normals, s) for s in shares]))
                 runs[n].append(time.perf_counter() - start)
+                cpu[n].append(max(used))
         timings = {n: float(np.median(t)) for n, t in runs.items()}
+        cpu_s = {n: float(np.median(t)) for n, t in cpu.items()}
         out["scale_out"] = {"templates": len(names), "seconds": timings, "speed_up": timings[1] / timings[instances],
-                            "runs": runs,
+                            "runs": runs, "cpu_seconds": cpu_s, "cpu_speed_up": cpu_s[1] / cpu_s[instances],
                             "shares": [sorted(s) for s in deal(names, [f"{i:03d}" for i in range(instances)], costs).values()]}
     if as_json:
         print(json.dumps(out, indent=1))
