@@ -36,7 +36,6 @@ __all__ = [
     "kabsch",
     "match_descriptors",
     "match_knn",
-    "normal_pose_votes",
     "normal_poses",
     "normal_votes",
     "pose_of_cluster",
@@ -272,30 +271,6 @@ def _about(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
     )
 
 
-def normal_pose_votes(
-    scene_points: np.ndarray,
-    scene_normals: np.ndarray,
-    template_points: np.ndarray,
-    template_normals: np.ndarray,
-    reference: np.ndarray,
-    *,
-    steps: int,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Poses ``(n * steps, 4, 4)`` and reference-point votes ``(n * steps, 3)`` of correspondences.
-
-    A correspondence of oriented points fixes a pose up to a turn about the normal: it aligns
-    the normals and tries ``steps`` turns. Each pose votes where it puts the template's
-    reference point (the Hough vote of Tombari & Di Stefano with the frame's unstable ``x`` axis
-    swept instead of trusted), so the votes of one instance meet at its reference point.
-    Vote ``i * steps + j`` is correspondence ``i``'s ``j``-th turn. (The detector takes the
-    votes alone, :func:`normal_votes`, and the poses of a peak's votes, :func:`normal_poses`.)
-    """
-    n = len(scene_points)
-    poses = normal_poses(scene_points, scene_normals, template_points, template_normals, np.arange(n * steps), steps=steps)
-    votes = normal_votes(scene_points, scene_normals, template_points, template_normals, reference, steps=steps)
-    return poses, votes
-
-
 def normal_votes(
     scene_points: np.ndarray,
     scene_normals: np.ndarray,
@@ -305,11 +280,17 @@ def normal_votes(
     *,
     steps: int,
 ) -> np.ndarray:
-    """The votes ``(n * steps, 3)`` of :func:`normal_pose_votes` without its poses.
+    """Reference-point votes ``(n * steps, 3)`` of correspondences of oriented points.
 
-    Vote ``(i, j)`` is ``R_ij (c - p_m) + p_s`` with ``R_ij`` the ``j``-th turn about the scene
-    normal after the normals' alignment: the aligned offset turned by Rodrigues' formula, no
-    rotation matrix per vote (most votes fall outside every peak; only a peak's poses are made).
+    A correspondence of oriented points fixes a pose up to a turn about the normal: it aligns
+    the normals and tries ``steps`` turns. Each pose votes where it puts the template's
+    reference point ``c`` (the Hough vote of Tombari & Di Stefano with the frame's unstable
+    ``x`` axis swept instead of trusted), so the votes of one instance meet at its reference
+    point; :func:`normal_poses` gives the poses of chosen votes. Vote ``i * steps + j`` is
+    correspondence ``i``'s ``j``-th turn, ``R_ij (c - p_m) + p_s`` with ``R_ij`` the ``j``-th
+    turn about the scene normal after the normals' alignment: the aligned offset turned by
+    Rodrigues' formula, no rotation matrix per vote (most votes fall outside every peak; only a
+    peak's poses are made).
     """
     n = len(scene_points)
     offset = np.einsum("nij,nj->ni", _align_vectors(template_normals, scene_normals), reference - template_points)
@@ -331,7 +312,7 @@ def normal_poses(
     steps: int,
 ) -> np.ndarray:
     """The poses ``(len(which), 4, 4)`` of votes ``which`` (flat ``i * steps + j``, see
-    :func:`normal_pose_votes`)."""
+    :func:`normal_votes`)."""
     which = np.asarray(which, dtype=np.int64)
     i, j = which // steps, which % steps
     align = _align_vectors(template_normals[i], scene_normals[i])

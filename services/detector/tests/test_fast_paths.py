@@ -11,7 +11,7 @@ from telepick.detector.clusters import hull_points, initial_poses
 from telepick.detector.config import DetectionConfig
 from telepick.detector.descriptors import SHOT_LENGTH, rgb_to_lab, shape_part, shot_descriptors
 from telepick.detector.detector import Detector, grid_subsample
-from telepick.detector.grouping import grid_peaks, normal_pose_votes, normal_poses, normal_votes
+from telepick.detector.grouping import grid_peaks, normal_poses, normal_votes
 from telepick.detector.surface import downsample
 from telepick.objectdb.files import sample_surface
 from telepick.robot.world import box_mesh
@@ -52,8 +52,8 @@ def test_votes_and_poses_apart_equal_the_votes_of_the_poses() -> None:
     t_normals[0] = -normals[0]  # opposite normals: the half-turn branch
     s_points, t_points = rng.uniform(-0.1, 0.1, (n, 3)), rng.uniform(-0.05, 0.05, (n, 3))
     reference = np.array([0.01, -0.02, 0.005])
-    poses, votes = normal_pose_votes(s_points, normals, t_points, t_normals, reference, steps=steps)
-    assert np.allclose(votes, normal_votes(s_points, normals, t_points, t_normals, reference, steps=steps), atol=1e-12)
+    poses = normal_poses(s_points, normals, t_points, t_normals, np.arange(n * steps), steps=steps)
+    votes = normal_votes(s_points, normals, t_points, t_normals, reference, steps=steps)
     # Each vote is where its pose puts the reference point, and its pose maps the template
     # point onto the scene point with the normals aligned.
     assert np.allclose(poses[:, :3, :3] @ reference + poses[:, :3, 3], votes, atol=1e-12)
