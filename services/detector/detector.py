@@ -39,6 +39,7 @@ from scipy.spatial import cKDTree
 from telepick.fusion.cloud import Cloud, transform_points
 from telepick.fusion.preprocess import query_workers
 from telepick.fusion.register import ColouredICP, Scale
+from telepick.fusion.voxelize import voxel_keys
 from telepick.objectdb.segment import euclidean_clusters, fit_plane_ransac
 
 from .arrays import unique_ints, unique_sorted
@@ -66,16 +67,11 @@ PREPARE_FACTOR = 0.65
 
 
 def grid_subsample(points: np.ndarray, spacing_m: float) -> np.ndarray:
-    """Indices of one point per occupied cell of a ``spacing_m`` grid (the first one)."""
+    """Indices of one point per occupied cell of a ``spacing_m`` grid (the first one); cells
+    named by fusion's voxel keys."""
     if spacing_m <= 0 or len(points) == 0:
         return np.arange(len(points))
-    cells = np.floor(points / spacing_m).astype(np.int64)
-    cells -= cells.min(axis=0)
-    dims = cells.max(axis=0) + 1
-    if float(np.prod(dims.astype(np.float64))) >= 2.0**62:  # too many cells for one int64 key
-        _, first = np.unique(cells, axis=0, return_index=True)
-        return np.sort(first)
-    keys = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]  # one int per cell
+    keys = voxel_keys(points, spacing_m)
     order = np.argsort(keys, kind="stable")
     _, first = unique_sorted(keys[order], return_index=True)
     return np.sort(order[first])
