@@ -230,8 +230,13 @@ class _Side:
 
     def __init__(self, mode: str, endpoint: str, kind: str, qos_name: str, count: int) -> None:
         self.keys = _keys(mode)
-        self.tally = _Tally(0)
+        self.payload = encode(_message(kind))  # what the typed side's message encodes to
+        self.tally = _Tally(len(self.payload))
         self._sink = _start_sink(mode, endpoint, kind, qos_name, count)
+
+    async def ready(self) -> None:
+        """Wait until the receiver's subscribers match this side's publishers."""
+        raise NotImplementedError
 
     async def received(self) -> tuple[int, int]:
         """The receiver's running count and the receive time of its last message."""
@@ -268,7 +273,6 @@ class _TypedSide(_Side):
     def __init__(self, endpoint: str, kind: str, qos_name: str, count: int) -> None:
         super().__init__("typed", endpoint, kind, qos_name, count)
         self.message = _message(kind)
-        self.tally = _Tally(len(encode(self.message)))
         self.qos = _qos(qos_name, count)
         self.bus = ZenohBus.open(BusSettings(connect=[endpoint]))
         self.pong = self.bus.subscribe(self.keys["pong"], type(self.message), qos=self.qos)
@@ -306,8 +310,6 @@ class _RawSide(_Side):
         import zenoh
 
         super().__init__("raw", endpoint, kind, qos_name, count)
-        self.payload = encode(_message(kind))
-        self.tally = _Tally(len(self.payload))
         kwargs = _zenoh_kwargs(_qos(qos_name, count))
         self.session = zenoh.open(zenoh_config(BusSettings(connect=[endpoint])))
         self.arrived = threading.Event()
