@@ -19,6 +19,7 @@ batched over hypotheses: no per-point Python loops.
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable
 
 import numpy as np
 from scipy.spatial import ConvexHull, cKDTree
@@ -161,6 +162,9 @@ def batched_icp(
     *,
     thresholds: list[float],
     keep: list[int],
+    view: Callable[[np.ndarray], np.ndarray] | None = None,
+    view_from: int = 0,
+    view_gap: float = 0.1,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Trimmed point-to-point ICP of the cluster onto the model from every pose at once.
 
@@ -168,10 +172,17 @@ def batched_icp(
     ``thresholds[i]`` and keeps the ``keep[i]`` best hypotheses (by the share of cluster
     points paired) for the next. Returns (poses, share of cluster points within the last
     threshold), best first.
+
+    ``view`` (poses -> score, higher better), scored once at iteration ``view_from`` and
+    again on the survivors, breaks the ties from then on: hypotheses within ``view_gap`` of the
+    best share are ranked by it (a single view fits a flat part turned or flipped about as
+    well; what the sensor saw of the model at each pose tells them apart).
     """
     poses = poses.copy()
     share = np.zeros(len(poses))
-    for threshold, count in zip(thresholds, keep, strict=True):
+    score: np.ndarray | None = None
+    last = len(thresholds) - 1
+    for i, (threshold, count) in enumerate(zip(thresholds, keep, strict=True)):
         local = apply_poses(np.linalg.inv(poses), cluster)  # the cluster in each hypothesis' model frame
         d, idx = tree.query(local.reshape(-1, 3), distance_upper_bound=threshold, workers=1)
         d, idx = d.reshape(len(poses), -1), idx.reshape(len(poses), -1)
@@ -181,6 +192,17 @@ def batched_icp(
         fitted = kabsch(p, np.broadcast_to(cluster, p.shape), w)
         ok = w.sum(axis=1) >= 6
         poses[ok] = fitted[ok]
-        order = np.argsort(-share, kind="stable")[:count]
+        if view is not None and (i == view_from or (i == last and score is not None)):
+            # Only the ties are scored (the rest rank by share; ties later, they come last).
+            tie = share >= share.max() - view_gap
+            score = np.full(len(poses), -np.inf) if score is None else score
+            score[tie] = view(poses[tie])
+        if score is None:
+            order = np.argsort(-share, kind="stable")[:count]
+        else:
+            # Ties first (by view), then the rest by share.
+            tie = share >= share.max() - view_gap
+            order = np.lexsort((-share, -np.where(tie, score, -np.inf), ~tie))[:count]
+            score = score[order]
         poses, share = poses[order], share[order]
     return poses, share

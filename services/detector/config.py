@@ -143,6 +143,14 @@ class DetectionConfig(_Section):
     cluster_icp_keep: list[int] = Field(
         default=[10000, 10000, 48, 24, 12, 8, 6, 4], min_length=1, description="Hypotheses kept after each iteration"
     )
+    cluster_view_ranking: bool = Field(
+        default=True,
+        description="Single views: the batched ICP's ties go to poses whose visible model surface the scene supports",
+    )
+    cluster_view_iteration: int = Field(
+        default=4, ge=0, description="Batched ICP iteration from which view evidence ranks the ties"
+    )
+    cluster_view_points: int = Field(default=200, ge=10, description="Model points the view evidence is scored on")
     cluster_refine: int = Field(default=3, ge=1, description="Best poses per cluster and template refined and verified")
     cluster_refine_distances_m: list[float] = Field(
         default=[0.006, 0.003], min_length=1, description="Point-to-plane ICP (cluster onto template) stages"

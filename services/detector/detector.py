@@ -53,7 +53,14 @@ from .descriptors import (
     shape_part,
     shot_descriptors,
 )
-from .grouping import consensus_poses, grid_peaks, match_knn, normal_poses, normal_votes
+from .grouping import (
+    apply_poses,
+    consensus_poses,
+    grid_peaks,
+    match_knn,
+    normal_poses,
+    normal_votes,
+)
 from .keypoints import harris3d
 from .surface import downsample, surface_normals
 from .threads import blas_threads
@@ -487,9 +494,13 @@ class Detector:
                 cluster, template.points, template.rests if template.rests is not None else np.zeros((0, 3, 3)),
                 plane=scene.plane, yaws=c.cluster_yaws, hull=self._hull(template),
             )  # fmt: skip
+            view = None
+            if c.cluster_view_ranking and scene.viewpoint is not None:
+                view = functools.partial(self._view_support, scene, template)
             poses, share = batched_icp(
                 poses, cluster, template.tree, template.points,
                 thresholds=c.cluster_icp_thresholds_m, keep=c.cluster_icp_keep,
+                view=view, view_from=c.cluster_view_iteration, view_gap=c.cluster_share_gap,
             )  # fmt: skip
             # The cluster lies on the model: a template that cannot explain most of it is not it.
             # ... and only poses about as good as the best are worth refining.
@@ -635,6 +646,38 @@ class Detector:
                 if self._clusters(scene)[owner][2] > self.config.cluster_extent_factor * template.diameter_m:
                     owner = -1  # several objects: every peak on it may be one
         return fitness, owner
+
+    def _view_support(
+        self, scene: PreparedScene, template: PreparedTemplate, poses: np.ndarray
+    ) -> np.ndarray:
+        """Per pose ``(H,)``: the share of a few hundred model points that the sensor could see
+        at that pose and the scene supports (within the inlier distance, normals agreeing: a
+        looser one lets a flipped pose's larger visible surface win),
+        less the share it saw past (model surface in free space); zeros without a viewpoint.
+
+        Scored on the model, not the cluster: a turned or flipped pose that still puts the
+        cluster on the model leaves visible model surface unexplained or seen through.
+        """
+        c = self.config
+        if not len(poses):
+            return np.zeros(0)
+        sparse = template.sparse[:: max(1, len(template.sparse) // c.cluster_view_points)]
+        rotations = poses[:, :3, :3]
+        moved = apply_poses(poses, template.points[sparse]).reshape(-1, 3)
+        normals = np.einsum("hij,nj->hni", rotations, template.normals[sparse]).reshape(-1, 3)
+        evidence = view_evidence(scene, moved, normals, 2 * c.inlier_m, c.voxel_m)
+        if evidence is None:
+            return np.zeros(len(poses))
+        visible, through = evidence
+        at = np.flatnonzero(visible)  # only what the sensor could see counts: query just that
+        distance, index = scene.tree.query(moved[at], distance_upper_bound=c.inlier_m, workers=1)
+        found = np.isfinite(distance)
+        cos = np.einsum("ij,ij->i", normals[at[found]], scene.normals[index[found]])
+        found[found] = (cos if scene.oriented else np.abs(cos)) >= c.normal_agreement
+        supported = np.zeros(len(moved), dtype=bool)
+        supported[at[found]] = True
+        shape = (len(poses), len(sparse))
+        return supported.reshape(shape).mean(axis=1) - through.reshape(shape).mean(axis=1)
 
     def _support(
         self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray, distance_m: float

@@ -57,3 +57,63 @@ def test_occluded_part_is_judged_by_its_visible_side() -> None:
         assert through.sum() / max(visible.sum(), 1) > true_through.sum() / max(true_visible.sum(), 1)
         checked += 1
     assert checked >= 2
+
+
+def _box_surface(size: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points and outward normals on a box's faces (centred on the origin), ``step`` apart."""
+    points, normals = [], []
+    for axis in range(3):
+        u, v = [a for a in range(3) if a != axis]
+        gu = np.arange(-size[u] / 2, size[u] / 2 + 1e-9, step)
+        gv = np.arange(-size[v] / 2, size[v] / 2 + 1e-9, step)
+        uu, vv = np.meshgrid(gu, gv, indexing="ij")
+        for sign in (-1.0, 1.0):
+            p = np.zeros((uu.size, 3))
+            p[:, u], p[:, v], p[:, axis] = uu.ravel(), vv.ravel(), sign * size[axis] / 2
+            n = np.zeros_like(p)
+            n[:, axis] = sign
+            points.append(p)
+            normals.append(n)
+    return np.vstack(points), np.vstack(normals)
+
+
+def test_view_evidence_breaks_the_batched_icp_tie_of_a_pose_lifted_onto_its_bottom_face() -> None:
+    """A flat box seen from straight above shows only its top face: the box resting on the table
+    and the box lifted by its height (its bottom face on those points) explain them equally
+    well; what the sensor could see of the model ranks the resting one first."""
+    from telepick.detector.clusters import batched_icp
+    from telepick.detector.detector import Detector
+
+    size = np.array([0.06, 0.05, 0.02])
+    detector = Detector()
+    c = detector.config
+    # The view: the table (but where the box stands) and the box's top face, normals up.
+    g = np.arange(-0.15, 0.15, 0.002)
+    xx, yy = np.meshgrid(g, g, indexing="ij")
+    table = np.c_[xx.ravel(), yy.ravel(), np.zeros(xx.size)]
+    table = table[~np.all(np.abs(table[:, :2]) <= size[:2] / 2 + 0.002, axis=1)]
+    tu, tv = np.meshgrid(np.arange(-size[0] / 2, size[0] / 2 + 1e-9, 0.002), np.arange(-size[1] / 2, size[1] / 2 + 1e-9, 0.002))
+    top = np.c_[tu.ravel(), tv.ravel(), np.full(tu.size, size[2])]
+    points = np.vstack([table, top])
+    normals = np.tile([0.0, 0.0, 1.0], (len(points), 1))
+    scene = detector.prepare_scene(points, normals=normals, viewpoint=np.array([0.0, 0.0, 0.6]))
+    assert scene.viewpoint is not None and scene.plane is not None
+    box, box_normals = _box_surface(size, 0.002)
+    template = detector.prepare_template("box", box, normals=box_normals, describe=False)
+    resting, lifted = np.eye(4), np.eye(4)
+    resting[2, 3], lifted[2, 3] = size[2] / 2, 1.5 * size[2]
+    cluster = scene.points[scene.points[:, 2] > size[2] / 2]
+    assert len(cluster) > 50
+    hypotheses = np.stack([lifted, resting])  # the lifted one first: plain share keeps it there
+    args = dict(thresholds=[0.005, 0.005], keep=[2, 2])
+    plain, plain_share = batched_icp(hypotheses, cluster, template.tree, template.points, **args)
+    assert abs(plain_share[0] - plain_share[1]) < c.cluster_share_gap  # a tie by share
+    assert abs(plain[0][2, 3] - lifted[2, 3]) < 0.003
+    view = detector._view_support(scene, template, hypotheses)
+    assert view[1] > view[0] + 0.1
+    ranked, _ = batched_icp(
+        hypotheses, cluster, template.tree, template.points, **args,
+        view=lambda poses: detector._view_support(scene, template, poses), view_from=0,
+        view_gap=c.cluster_share_gap,
+    )  # fmt: skip
+    assert abs(ranked[0][2, 3] - resting[2, 3]) < 0.003
