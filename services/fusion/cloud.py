@@ -45,12 +45,11 @@ class Cloud:
 
     def select(self, index: np.ndarray) -> Cloud:
         """The points at ``index`` (a boolean mask or integer indices)."""
-        return Cloud(
-            self.points[index],
-            None if self.colours is None else self.colours[index],
-            None if self.normals is None else self.normals[index],
-            self.viewpoint,
-        )
+        index = np.asarray(index)
+        if index.dtype == bool:
+            index = np.flatnonzero(index)  # rows by take: several times faster than a row mask
+        take = lambda a: None if a is None else a.take(index, axis=0)  # noqa: E731
+        return Cloud(take(self.points), take(self.colours), take(self.normals), self.viewpoint)
 
     def transformed(self, b_from_a: np.ndarray) -> Cloud:
         """The same cloud expressed in frame b."""

@@ -1,7 +1,9 @@
 """Fusion's settings: every default in one place, one model per concern.
 
-The registration defaults are those of the paper's pipeline, which follows Park, Zhou and Koltun's
-coloured ICP: sigma = 0.968, voxel scales 4, 2, 1 cm with at most 50, 30, 14 iterations.
+The registration defaults follow the paper's pipeline, after Park, Zhou and Koltun's coloured ICP:
+sigma = 0.968, voxel scales 4, 2, 1 cm (at most 50, 30, 8 iterations; the texture-less path adds
+``release_iterations`` at 1 cm). Against the fused model the finest scale is 1.5 cm
+(``model.min_voxel_m``): the model's points are 1 cm apart.
 Override any key from a YAML file or ``TELEPICK_FUSION_<SECTION>__<KEY>`` variables.
 """
 
@@ -61,25 +63,45 @@ class PreprocessConfig(_Section):
 class RegistrationConfig(_Section):
     """Fine alignment: the LM coloured ICP (see telepick.fusion.register)."""
 
-    voxel_sizes_m: list[float] = Field(default=[0.04, 0.02, 0.015], min_length=1)
-    max_iterations: list[int] = Field(default=[50, 30, 14], min_length=1)
+    voxel_sizes_m: list[float] = Field(default=[0.04, 0.02, 0.01], min_length=1)
+    max_iterations: list[int] = Field(default=[50, 30, 8], min_length=1)
     sigma: float = Field(default=0.968, ge=0, le=1, description="Weight of geometry vs colour")
     adaptive_sigma: bool = Field(
         default=True, description="Set sigma per iteration from the residual spreads (inverse variance)"
     )
     colour_confidence: float = Field(default=1.0, gt=0, description="Adaptive sigma: trust in colour")
     correspondence_factor: float = Field(default=1.5, gt=0, description="x voxel = max pair distance")
+    finest_correspondence_factor: float | None = Field(
+        default=1.0, gt=0,
+        description="The finest scale's own correspondence_factor on geometry alone (None: the same). Wide pairs "
+        "reach a far start at the coarse scales; at the finest they match points to surfaces they do not lie on "
+        "and bend the rotation (the coloured path keeps correspondence_factor: its colour term wants the reach)",
+    )
     kernel_factor: float = Field(default=0.5, ge=0, description="x pair distance = Huber threshold (0: L2)")
     colour_kernel: float = Field(default=0.1, ge=0, description="Huber threshold of the colour residual")
     lm_tau: float = Field(default=1e-4, gt=0, description="Initial damping = tau * max(diag H)")
     convergence_factor: float = Field(
         default=0.02, gt=0, description="A scale ends when a step moves points less than this x voxel"
     )
-    max_source_points: int = Field(default=10000, ge=100, description="Source sub-sample per scale")
+    max_source_points: int = Field(default=5000, ge=100, description="Source sub-sample per scale")
     knn: int = Field(default=10, ge=4, description="Neighbours for normals and colour gradients")
     normal_radius_factor: float = Field(default=2.0, gt=0, description="x voxel = neighbour radius")
     texture_threshold: float = Field(
         default=0.006, ge=0, description="Median intensity change per voxel below which colour is ignored"
+    )
+    wide_voxel_factor: float = Field(
+        default=2.0, ge=0,
+        description="Target normals from a wide fit (knn neighbours within wide_radius_factor voxels, on a copy "
+        "at this x voxel) where it is planar, from the narrow fit elsewhere (edges); 0: the narrow fit alone",
+    )
+    wide_radius_factor: float = Field(default=4.0, gt=0, description="x voxel = wide neighbour radius")
+    texture_sample: int | None = Field(
+        default=2000, ge=100,
+        description="The texture test runs on this many target points first; all gradients only if textured",
+    )
+    max_input_points: int | None = Field(
+        default=80000, ge=1000,
+        description="Clouds with more points are thinned (a fixed-seed random pick) before the finest voxels (None: all)",
     )
     fallback_motion_factor: float = Field(default=3.0, gt=0)
     fallback_fitness_drop: float = Field(default=0.1, ge=0)
@@ -88,6 +110,11 @@ class RegistrationConfig(_Section):
         description="Texture-less targets: translation directions with less than this share of the best-constrained "
         "direction's information (rotations as displacement at the source's radius) are held at the start "
         "(a slide along a crease; 0: none are)",
+    )
+    release_iterations: int = Field(
+        default=5, ge=0,
+        description="Texture-less, no prior: this many iterations at the finest scale after the held schedule "
+        "with nothing held, so that the rotation is not bent by a held translation (0: none)",
     )
 
     @model_validator(mode="after")
@@ -122,6 +149,12 @@ class ModelConfig(_Section):
     merge_min_rotation_deg: float = Field(default=0.5, ge=0)
     target: Literal["model", "frame"] = Field(
         default="model", description="Register to the model built so far, or to the previous frame"
+    )
+    min_voxel_m: float = Field(
+        default=0.015, ge=0,
+        description="Registration against the model runs no finer than this voxel: the model's points are "
+        "dedup_radius_m apart, so finer voxels hold one point each, average none of its noise, and bend the fit "
+        "(a frame target keeps registration.voxel_sizes_m)",
     )
     target_margin_m: float = Field(default=0.1, ge=0, description="Model crop margin around the frame")
     target_reuse_translation_m: float = Field(

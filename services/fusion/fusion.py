@@ -78,7 +78,13 @@ class Fusion:
         self.settings = settings
         self.method = method
         self.use_prior = settings.stream.use_prior if use_prior is None else use_prior
-        self.registration = get_registration(method, settings.registration)
+        registration = settings.registration
+        if settings.model.target == "model":
+            floor = settings.model.min_voxel_m
+            registration = registration.model_copy(
+                update={"voxel_sizes_m": [max(v, floor) for v in registration.voxel_sizes_m]}
+            )
+        self.registration = get_registration(method, registration)
         self.model = Model(dedup_radius_m=settings.model.dedup_radius_m, max_points=settings.model.max_points)
         pre = settings.preprocess
         self._box = (
@@ -212,7 +218,8 @@ class Fusion:
                 # rotation's error at the scene's depth) against the finest scale's reach.
                 depth = float(np.median(down.points[:, 2]))
                 spread = 3.0 * (track.prior_sigma_m or 0.0) + 3.0 * np.radians(track.prior_sigma_deg) * depth
-                within = spread <= icp.correspondence_factor * targets[finest].voxel_m
+                geometric = not (targets[finest].colour_informative and icp.sigma < 1.0)
+                within = spread <= icp.max_distance(targets[finest].voxel_m, geometric=geometric)
                 if within or start_fitness < track.coarse_min_fitness:
                     # The finest level alone: the prior is inside its reach, or there is too
                     # little overlap for a coarse scale's wide correspondences (false matches).

@@ -12,7 +12,7 @@ from scipy.spatial import cKDTree
 
 from .preprocess import query_workers
 
-__all__ = ["estimate_normals", "neighbours", "smallest_eigenvectors", "solve_symmetric_3x3"]
+__all__ = ["adaptive_normals", "estimate_normals", "normals_and_variation", "neighbours", "smallest_eigenvectors", "solve_symmetric_3x3"]
 
 
 def neighbours(
@@ -40,11 +40,14 @@ def _sym(s: tuple[np.ndarray, ...]) -> np.ndarray:
     return np.stack([np.stack([xx, xy, xz], -1), np.stack([xy, yy, yz], -1), np.stack([xz, yz, zz], -1)], -2)
 
 
-def smallest_eigenvectors(m: np.ndarray) -> np.ndarray:
+def smallest_eigenvectors(
+    m: np.ndarray, *, with_values: bool = False
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Unit eigenvector of the smallest eigenvalue of each symmetric (N, 3, 3) matrix.
 
     Eigenvalue by the trigonometric formula (Smith 1961); eigenvector as the longest cross
     product of two rows of ``M - lambda I``. Isotropic matrices give an arbitrary unit vector.
+    ``with_values`` also returns the smallest eigenvalues, (vectors, values).
     """
     a00, a11, a22 = m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]
     a01, a02, a12 = m[:, 0, 1], m[:, 0, 2], m[:, 1, 2]
@@ -70,6 +73,8 @@ def smallest_eigenvectors(m: np.ndarray) -> np.ndarray:
     ok = norm > 0
     out[ok] = vector[ok] / norm[ok, None]
     out[~ok] = (0.0, 0.0, 1.0)
+    if with_values:
+        return out, smallest
     return out
 
 
@@ -116,5 +121,40 @@ def estimate_normals(
     if viewpoint is not None:
         towards = viewpoint - (points if centres is None else centres)
         flip = np.einsum("ij,ij->i", normals, towards) < 0
+        normals[flip] *= -1.0
+    return normals
+
+
+def normals_and_variation(points: np.ndarray, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unoriented normals (N, 3) of the neighbourhoods ``index`` and their surface variation
+    (smallest covariance eigenvalue over the trace: 0 on a plane, 1/3 at most)."""
+    x, y, z = (points[:, axis][index] for axis in range(3))  # (N, k) each
+    x = x - x.mean(axis=1, keepdims=True)
+    y = y - y.mean(axis=1, keepdims=True)
+    z = z - z.mean(axis=1, keepdims=True)
+    sums = tuple(np.einsum("ij,ij->i", a, b) for a, b in ((x, x), (y, y), (z, z), (x, y), (x, z), (y, z)))
+    normals, smallest = smallest_eigenvectors(_sym(sums), with_values=True)
+    return normals, smallest / np.maximum(sums[0] + sums[1] + sums[2], 1e-300)
+
+
+def adaptive_normals(
+    narrow: tuple[np.ndarray, np.ndarray],
+    wide: tuple[np.ndarray, np.ndarray],
+    points: np.ndarray,
+    *,
+    viewpoint: np.ndarray | None = None,
+) -> np.ndarray:
+    """Per point the wide fit's normal where it is planar, the narrow fit's elsewhere (N, 3).
+
+    ``narrow`` and ``wide`` are (normals, surface variation) of each point's narrow and wide
+    neighbourhood (:func:`normals_and_variation`). A wide fit averages the depth noise of many
+    points, which a narrow one cannot, but across an edge (a part on a table) it tilts the normal
+    of the surface towards the other one and biases a point-to-plane rotation. The wide normal is
+    kept where its surface variation is no larger than the narrow one's, i.e. where widening the
+    support found no second surface. Normals point towards ``viewpoint`` when given.
+    """
+    normals = np.where((wide[1] <= narrow[1])[:, None], wide[0], narrow[0])
+    if viewpoint is not None:
+        flip = np.einsum("ij,ij->i", normals, viewpoint - points) < 0
         normals[flip] *= -1.0
     return normals

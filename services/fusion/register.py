@@ -40,7 +40,13 @@ from scipy.spatial import cKDTree
 
 from .cloud import Cloud, transform_points
 from .config import RegistrationConfig
-from .normals import estimate_normals, neighbours, solve_symmetric_3x3
+from .normals import (
+    adaptive_normals,
+    estimate_normals,
+    neighbours,
+    normals_and_variation,
+    solve_symmetric_3x3,
+)
 from .preprocess import query_workers
 from .voxelize import voxel_down_sample
 
@@ -55,6 +61,7 @@ __all__ = [
     "get_registration",
     "prepare_target",
     "se3_exp",
+    "thinned",
 ]
 
 
@@ -64,6 +71,7 @@ class Scale:
 
     voxel_m: float
     max_iterations: int
+    correspondence_factor: float | None = None  # x voxel = max pair distance (None: the ICP's)
 
 
 @dataclass(frozen=True, slots=True)
@@ -173,19 +181,28 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
 
 
 def colour_gradients(
-    points: np.ndarray, normals: np.ndarray, values: np.ndarray, index: np.ndarray
+    points: np.ndarray,
+    normals: np.ndarray,
+    values: np.ndarray,
+    index: np.ndarray,
+    *,
+    rows: np.ndarray | None = None,
 ) -> np.ndarray:
     """Per-point gradient ``d`` of ``values`` on each point's tangent plane, from its neighbours.
 
     Least squares over the neighbours ``j`` of ``q``: ``values_j - values_q ~ d . P(q_j - q)``,
     ``P`` the projection on the tangent plane, with ``d . n = 0`` enforced by a weighted row
-    (as Park et al. do), solved in closed form per point.
+    (as Park et al. do), solved in closed form per point. ``rows`` limits it to those points
+    (their gradients, in that order).
     """
+    centres, own = points, values
+    if rows is not None:
+        centres, normals, own, index = points[rows], normals[rows], values[rows], index[rows]
     nx, ny, nz = normals[:, 0:1], normals[:, 1:2], normals[:, 2:3]
-    ox, oy, oz = (points[:, axis][index] - points[:, axis : axis + 1] for axis in range(3))
+    ox, oy, oz = (points[:, axis][index] - centres[:, axis : axis + 1] for axis in range(3))
     along = ox * nx + oy * ny + oz * nz
     ox, oy, oz = ox - along * nx, oy - along * ny, oz - along * nz  # on the tangent plane
-    delta = values[index] - values[:, None]
+    delta = values[index] - own[:, None]
     dot = lambda a, b: np.einsum("ij,ij->i", a, b)  # noqa: E731
     xx, yy, zz = dot(ox, ox), dot(oy, oy), dot(oz, oz)
     xy, xz, yz = dot(ox, oy), dot(ox, oz), dot(oy, oz)
@@ -214,31 +231,77 @@ def prepare_target(
     normal_radius_factor: float = 2.0,
     texture_threshold: float = 0.006,
     downsample: bool = True,
+    wide_voxel_factor: float = 0.0,
+    wide_radius_factor: float = 4.0,
+    texture_sample: int | None = None,
+    with_gradients: bool = True,
 ) -> Target:
     """Down-sample ``cloud`` to ``voxel_m`` and compute normals, intensity and colour gradients.
 
     Normals kept in ``cloud`` (e.g. a model's) are reused; else they are estimated and oriented
     towards ``cloud.viewpoint``. ``texture_threshold`` is the median intensity change across one
-    voxel below which the colour term is considered uninformative.
+    voxel below which the colour term is considered uninformative, tested on ``texture_sample``
+    points first (None: all) so that a texture-less target skips the full gradient fit;
+    ``with_gradients`` False skips it outright (a level of a pyramid whose finest level is
+    texture-less: the colour term is off at every scale). ``wide_voxel_factor`` > 0 estimates new
+    normals by :func:`telepick.fusion.normals.adaptive_normals`, the wide fit from ``knn``
+    neighbours within ``wide_radius_factor`` voxels on a copy at ``wide_voxel_factor`` voxels.
     """
     down = voxel_down_sample(cloud, voxel_m) if downsample else cloud
     points = down.points
     tree = cKDTree(points, balanced_tree=False, compact_nodes=False)
-    index = neighbours(tree, points, k=knn, radius_m=normal_radius_factor * voxel_m)
     normals = down.normals
+    index = neighbours(tree, points, k=knn, radius_m=normal_radius_factor * voxel_m)
+    if normals is None and wide_voxel_factor > 0:
+        # The wide fit on a copy at coarser voxels (a few times fewer points, so a few times
+        # cheaper than as many neighbours at this scale), read at each point's nearest one.
+        coarse = voxel_down_sample(Cloud(points), wide_voxel_factor * voxel_m).points
+        coarse_tree = cKDTree(coarse, balanced_tree=False, compact_nodes=False)
+        wide_normals, wide_variation = normals_and_variation(
+            coarse, neighbours(coarse_tree, coarse, k=knn, radius_m=wide_radius_factor * voxel_m)
+        )
+        _, nearest = coarse_tree.query(points, workers=query_workers(len(points)))
+        normals = adaptive_normals(
+            normals_and_variation(points, index), (wide_normals[nearest], wide_variation[nearest]), points,
+            viewpoint=down.viewpoint,
+        )
     if normals is None:
         normals = estimate_normals(points, index, viewpoint=down.viewpoint)
     values = down.intensity()
-    if down.colours is None:
-        gradients = np.zeros_like(points)
-        texture = 0.0
-    else:
-        gradients = colour_gradients(points, normals, values, index)
-        texture = float(np.median(np.linalg.norm(gradients, axis=1))) * voxel_m
+    gradients = np.zeros_like(points)
+    texture = 0.0
+    if down.colours is not None and with_gradients:
+        # The texture test on a fixed sub-sample first: a texture-less target (sigma = 1)
+        # never reads its gradients, so they are computed for every point only when needed.
+        sample = None
+        if texture_sample and len(points) > texture_sample:
+            sample = np.random.default_rng(0).choice(len(points), texture_sample, replace=False)
+            texture = _texture(colour_gradients(points, normals, values, index, rows=sample), voxel_m)
+        if sample is None or texture >= texture_threshold:
+            gradients = colour_gradients(points, normals, values, index)
+            texture = _texture(gradients, voxel_m)
     return Target(
         points, normals, values, gradients, tree, voxel_m, texture, texture >= texture_threshold,
         _pack(points, normals, gradients, values),
     )
+
+
+def thinned(cloud: Cloud, max_points: int | None) -> Cloud:
+    """A fixed-seed random pick of about ``max_points`` of ``cloud`` (None: all of it).
+
+    A full-resolution frame holds tens of pixels per finest voxel; voxel averaging needs a
+    handful, and every point costs the same in the voxel sort. Random, not every k-th point:
+    a regular pick of the valid pixels aliases with the holes of a depth image, which moves
+    the voxel centroids of one frame against the next's (0.7 mm on a synthetic sequence).
+    """
+    if not max_points or len(cloud) <= max_points:
+        return cloud
+    return cloud.select(np.random.default_rng(0).random(len(cloud)) < max_points / len(cloud))
+
+
+def _texture(gradients: np.ndarray, voxel_m: float) -> float:
+    """Median intensity change across one voxel."""
+    return float(np.median(np.linalg.norm(gradients, axis=1))) * voxel_m
 
 
 class TargetPyramid(Sequence[Target]):
@@ -266,11 +329,14 @@ class TargetPyramid(Sequence[Target]):
             finer = len(self) - 1 if i == len(self) - 1 else i + 1
             if finer != i:
                 self[finer]  # noqa: B018 - builds the finer level first
-            level = self.cloud
-            if finer != i:
+            if finer == i:
+                level = thinned(self.cloud, self._icp.max_input_points)
+                with_gradients = True
+            else:
                 below = self._levels[finer]
                 level = Cloud(below.points, _colours_of(self.cloud, below), below.normals, self.cloud.viewpoint)
-            self._levels[i] = self._icp._prepare(level, self._voxels[i])
+                with_gradients = self._levels[len(self) - 1].colour_informative
+            self._levels[i] = self._icp._prepare(level, self._voxels[i], with_gradients=with_gradients)
         return self._levels[i]
 
     @property
@@ -313,6 +379,11 @@ class ColouredICP:
         fallback_motion_factor: float = 3.0,
         fallback_fitness_drop: float = 0.1,
         degeneracy_ratio: float = 0.0,
+        release_iterations: int = 0,
+        wide_voxel_factor: float = 0.0,
+        wide_radius_factor: float = 4.0,
+        texture_sample: int | None = None,
+        max_input_points: int | None = None,
     ) -> None:
         if not 0.0 <= sigma <= 1.0:
             raise ValueError(f"sigma must lie in [0, 1], got {sigma}")
@@ -334,6 +405,11 @@ class ColouredICP:
         self.fallback_motion_factor = fallback_motion_factor
         self.fallback_fitness_drop = fallback_fitness_drop
         self.degeneracy_ratio = degeneracy_ratio
+        self.release_iterations = release_iterations
+        self.wide_voxel_factor = wide_voxel_factor
+        self.wide_radius_factor = wide_radius_factor
+        self.texture_sample = texture_sample
+        self.max_input_points = max_input_points
 
     # Public interface -----------------------------------------------------------------------
     def prepare_targets(self, cloud: Cloud) -> list[Target]:
@@ -355,7 +431,7 @@ class ColouredICP:
         """
         limit = self.max_source_points if max_points is None else max_points
         levels: list[tuple[np.ndarray, np.ndarray]] = []
-        level = cloud
+        level = thinned(cloud, self.max_input_points)
         for scale in sorted(self.scales, key=lambda s: s.voxel_m):
             level = voxel_down_sample(level, max(scale.voxel_m, voxel_m or 0.0))
             points, values = level.points, level.intensity()
@@ -364,6 +440,12 @@ class ColouredICP:
                 points, values = points[pick], values[pick]
             levels.append((points, values))
         return levels[::-1]
+
+    def max_distance(self, voxel_m: float, *, geometric: bool = True) -> float:
+        """The correspondence distance of the scale with voxel ``voxel_m`` (that scale's own
+        factor where it has one, which only the geometry-only path uses)."""
+        factor = next((s.correspondence_factor for s in self.scales if s.voxel_m == voxel_m), None)
+        return ((factor if geometric else None) or self.correspondence_factor) * voxel_m
 
     def fitness(self, points: np.ndarray, target: Target, pose: np.ndarray) -> float:
         """Share of ``points`` moved by ``pose`` with a target point within the scale's distance."""
@@ -427,13 +509,17 @@ class ColouredICP:
         return result
 
     # Private interface ----------------------------------------------------------------------
-    def _prepare(self, cloud: Cloud, voxel_m: float) -> Target:
+    def _prepare(self, cloud: Cloud, voxel_m: float, *, with_gradients: bool = True) -> Target:
         return prepare_target(
             cloud,
             voxel_m=voxel_m,
             knn=self.knn,
             normal_radius_factor=self.normal_radius_factor,
             texture_threshold=self.texture_threshold,
+            wide_voxel_factor=self.wide_voxel_factor,
+            wide_radius_factor=self.wide_radius_factor,
+            texture_sample=self.texture_sample,
+            with_gradients=with_gradients,
         )
 
     def _run(
@@ -458,9 +544,26 @@ class ColouredICP:
         for k, level in enumerate(levels):
             src, src_values = sources[level]
             cap = schedule[level].max_iterations if max_iterations is None else max_iterations[k]
+            # A scale's own (tighter) pair distance on geometry alone: with colour, the colour
+            # term's tangent-plane model wants the wider pairs (kitchen 30 -> 36: 10.4 mm at one
+            # voxel, 8.9 mm at 1.5).
+            factor = (None if use_colour else schedule[level].correspondence_factor) or self.correspondence_factor
             pose, used, condition, converged = self._lm(
                 src, src_values, targets[level], pose, sigma=sigma, max_iterations=cap, prior=prior,
-                degeneracy_ratio=self.degeneracy_ratio if hold_free else 0.0,
+                degeneracy_ratio=self.degeneracy_ratio if hold_free else 0.0, factor=factor,
+            )
+            iterations += used
+        if hold_free and self.release_iterations > 0 and self.degeneracy_ratio > 0 and prior is None:
+            # The held directions stayed at the start, and the rotation absorbed what that cost
+            # (a camera that moved along a weak direction): once at the finest scale, near the
+            # solution, a few steps with nothing held let the rotation settle where the points
+            # put it; the translation barely moves from there, a slide has no room to start.
+            level = levels[-1]
+            src, src_values = sources[level]
+            factor = schedule[level].correspondence_factor or self.correspondence_factor
+            pose, used, condition, converged = self._lm(
+                src, src_values, targets[level], pose, sigma=sigma, max_iterations=self.release_iterations,
+                factor=factor,
             )
             iterations += used
         fitness, rmse = self._fit(sources[-1][0], targets[len(targets) - 1], pose)
@@ -492,9 +595,10 @@ class ColouredICP:
         max_iterations: int,
         prior: PosePrior | None = None,
         degeneracy_ratio: float = 0.0,
+        factor: float | None = None,
     ) -> tuple[np.ndarray, int, float, bool]:
         """LM at one scale; returns (pose, iterations, condition number, converged)."""
-        max_distance = self.correspondence_factor * target.voxel_m
+        max_distance = (factor or self.correspondence_factor) * target.voxel_m
         huber_g = self.kernel_factor * max_distance
         huber_c = self.colour_kernel
         radius = float(np.sqrt(np.mean(np.sum((points - points.mean(axis=0)) ** 2, axis=1))))
@@ -684,7 +788,10 @@ def _with_path(result: RegistrationResult, path: str, *, iterations: int | None 
 def get_registration(config: RegistrationConfig) -> ColouredICP:
     """Our registration as the settings describe it."""
     return ColouredICP(
-        scales=[Scale(v, i) for v, i in zip(config.voxel_sizes_m, config.max_iterations, strict=True)],
+        scales=[
+            Scale(v, i, config.finest_correspondence_factor if v == min(config.voxel_sizes_m) else None)
+            for v, i in zip(config.voxel_sizes_m, config.max_iterations, strict=True)
+        ],
         sigma=config.sigma,
         adaptive_sigma=config.adaptive_sigma,
         colour_confidence=config.colour_confidence,
@@ -700,4 +807,9 @@ def get_registration(config: RegistrationConfig) -> ColouredICP:
         fallback_motion_factor=config.fallback_motion_factor,
         fallback_fitness_drop=config.fallback_fitness_drop,
         degeneracy_ratio=config.degeneracy_ratio,
+        release_iterations=config.release_iterations,
+        wide_voxel_factor=config.wide_voxel_factor,
+        wide_radius_factor=config.wide_radius_factor,
+        texture_sample=config.texture_sample,
+        max_input_points=config.max_input_points,
     )

@@ -145,3 +145,80 @@ def test_a_crease_does_not_slide_away() -> None:
     error = np.linalg.inv(target_from_source) @ result.target_from_source
     assert abs(error[1, 3]) < 2e-3 and abs(error[2, 3]) < 2e-3, error  # the constrained axes: recovered
     assert abs(error[0, 3]) <= 0.03 + 2e-3, error  # along the crease: no farther than the start was
+
+
+def test_adaptive_normals_keep_a_table_flat_next_to_a_box() -> None:
+    """Next to an edge a wide fit tilts a table's normal towards the box's side; the adaptive
+    choice keeps the narrow fit there and the wide one on the open, noisy table."""
+    from scipy.spatial import cKDTree
+
+    from telepick.fusion.normals import adaptive_normals, neighbours, normals_and_variation
+
+    rng = np.random.default_rng(5)
+    step = 0.005
+    gx, gy = np.meshgrid(np.arange(-0.2, 0.2, step), np.arange(-0.2, 0.2, step))
+    table = np.column_stack([gx.ravel(), gy.ravel(), rng.normal(0.0, 3e-4, gx.size)])
+    table = table[table[:, 0] < 0.05]
+    gy2, gz = np.meshgrid(np.arange(-0.2, 0.2, step), np.arange(step, 0.1, step))
+    side = np.column_stack([np.full(gy2.size, 0.05), gy2.ravel(), gz.ravel()])  # the box's side, x = 5 cm
+    points = np.vstack([table, side])
+    tree = cKDTree(points)
+    narrow_index = neighbours(tree, points, k=10, radius_m=0.01)
+    wide_index = neighbours(tree, points, k=120, radius_m=0.04)
+    narrow, wide = normals_and_variation(points, narrow_index), normals_and_variation(points, wide_index)
+    normals = adaptive_normals(narrow, wide, points, viewpoint=np.array([0.0, 0.0, 1.0]))
+    tilt = lambda n: np.degrees(np.arccos(np.clip(np.abs(n[:, 2]), 0.0, 1.0)))  # noqa: E731
+    near = np.flatnonzero((table[:, 0] > 0.03) & (table[:, 0] < 0.045) & (np.abs(table[:, 1]) < 0.15))
+    open_table = np.flatnonzero((table[:, 0] < -0.05) & (np.abs(table[:, 1]) < 0.15))
+    assert np.median(tilt(wide[0][near])) > 5.0  # the wide fit alone leans towards the side
+    assert np.median(tilt(normals[near])) < 2.0
+    # On the open table the wide fit is the less noisy one, and it is the one kept.
+    assert np.mean(tilt(normals[open_table])) < 0.8 * np.mean(tilt(narrow[0][open_table]))
+    assert np.all(normals[:, 2][: len(table)] > 0)  # oriented towards the viewpoint
+
+
+def test_the_finest_scale_has_its_own_correspondence_distance() -> None:
+    icp = get_registration(RegistrationConfig(voxel_sizes_m=[0.04, 0.02, 0.01], max_iterations=[5, 5, 5]))
+    assert icp.max_distance(0.04) == pytest.approx(0.06)
+    assert icp.max_distance(0.01) == pytest.approx(0.01)
+    same = get_registration(RegistrationConfig(finest_correspondence_factor=None))
+    assert same.max_distance(min(s.voxel_m for s in same.scales)) == pytest.approx(1.5 * 0.01)
+
+
+def test_a_textureless_target_skips_its_gradients_and_a_textured_one_gets_them_all() -> None:
+    from telepick.fusion.register import prepare_target
+
+    rng = np.random.default_rng(6)
+    xy = rng.uniform(-0.3, 0.3, size=(40000, 2))
+    points = np.column_stack([xy, np.full(len(xy), 0.8)])
+    plain = Cloud(points, np.full((len(points), 3), 128, np.uint8), None, np.zeros(3))
+    stripes = ((np.sin(xy[:, 0] * 60.0) > 0) * 200 + 20).astype(np.uint8)
+    textured = Cloud(points, np.repeat(stripes[:, None], 3, axis=1), None, np.zeros(3))
+    flat = prepare_target(plain, voxel_m=0.01, texture_sample=500)
+    assert not flat.colour_informative and not flat.gradients.any()
+    sampled = prepare_target(textured, voxel_m=0.01, texture_sample=500)
+    full = prepare_target(textured, voxel_m=0.01, texture_sample=None)
+    assert sampled.colour_informative and full.colour_informative
+    np.testing.assert_allclose(sampled.gradients, full.gradients)  # every point's, not the sample's
+
+
+def test_the_release_lets_the_rotation_settle_after_a_held_slide() -> None:
+    """A crease with a low bump: the bump pins the slide only weakly, so the hold keeps the
+    start along it and the rotation bends to make up for it; the unheld steps at the finest
+    scale straighten the rotation without giving up the hold's translation."""
+    rng = np.random.default_rng(7)
+    n = 8000
+    floor = np.column_stack([rng.uniform(-0.4, 0.4, n), rng.uniform(0.0, 0.4, n), np.full(n, 0.6)])
+    wall = np.column_stack([rng.uniform(-0.4, 0.4, n), np.zeros(n), rng.uniform(0.2, 0.6, n)])
+    x, y = rng.uniform(-0.1, 0.1, 3000), rng.uniform(0.05, 0.25, 3000)
+    bump = np.column_stack([x, y, 0.6 - 0.01 * np.exp(-(x**2 + (y - 0.15) ** 2) / 0.003)])
+    target = Cloud(np.vstack([floor, wall, bump]) + rng.normal(0, 5e-4, (2 * n + 3000, 3)), None, None, np.zeros(3))
+    target_from_source = se3_exp(np.array([0.0, 0.0, 0.02, 0.01, 0.004, -0.003]))
+    source = target.transformed(np.linalg.inv(target_from_source))
+    held, released = (
+        get_registration(RegistrationConfig(release_iterations=k)).register(source, target) for k in (0, 5)
+    )
+    r_held = errors(held.target_from_source, target_from_source)[1]
+    t_released, r_released = errors(released.target_from_source, target_from_source)
+    assert r_released <= r_held + 1e-6, (r_held, r_released)
+    assert t_released < 0.015 and r_released < 0.5, (t_released, r_released)

@@ -176,3 +176,31 @@ def test_voxel_runs_give_the_same_voxels_as_a_plain_sort() -> None:
         if cloud.colours is not None:
             mean = np.stack([np.bincount(inverse, cloud.colours[:, a].astype(float)) / counts for a in range(3)], 1)
             np.testing.assert_array_equal(down.colours, np.clip(np.rint(mean), 0, 255).astype(np.uint8))
+
+
+def test_thinning_keeps_about_the_limit_the_same_way_each_time() -> None:
+    from telepick.fusion.register import thinned
+
+    rng = np.random.default_rng(9)
+    cloud = Cloud(rng.normal(size=(100000, 3)), rng.integers(0, 256, (100000, 3)).astype(np.uint8))
+    assert thinned(cloud, None) is cloud and thinned(cloud, 200000) is cloud
+    a, b = thinned(cloud, 30000), thinned(cloud, 30000)
+    assert abs(len(a) - 30000) < 600
+    np.testing.assert_array_equal(a.points, b.points)
+    # Each kept point keeps its own colour (rows picked together).
+    row = {tuple(p): tuple(c) for p, c in zip(cloud.points[:2000], cloud.colours[:2000], strict=True)}
+    assert all(row[tuple(p)] == tuple(c) for p, c in zip(a.points, a.colours, strict=True) if tuple(p) in row)
+
+
+def test_registration_against_the_model_runs_no_finer_than_its_spacing() -> None:
+    from telepick.fusion.config import FusionSettings
+    from telepick.fusion.fusion import Fusion
+
+    settings = FusionSettings()
+    assert min(settings.registration.voxel_sizes_m) < settings.model.min_voxel_m
+    model_scales = [s.voxel_m for s in Fusion(settings).registration.scales]
+    assert min(model_scales) == pytest.approx(settings.model.min_voxel_m)
+    assert model_scales[:-1] == settings.registration.voxel_sizes_m[:-1]  # the coarse ones as set
+    frame_target = FusionSettings(model={"target": "frame"})
+    frame_scales = [s.voxel_m for s in Fusion(frame_target).registration.scales]
+    assert frame_scales == frame_target.registration.voxel_sizes_m
