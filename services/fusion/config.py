@@ -111,6 +111,12 @@ class RegistrationConfig(_Section):
         "direction's information (rotations as displacement at the source's radius) are held at the start "
         "(a slide along a crease; 0: none are)",
     )
+    degenerate_condition: float = Field(
+        default=10000.0, ge=0,
+        description="Texture-less, no prior: a geometric fit whose normal equations' condition number exceeds this "
+        "is redone with the colour term, which, however faint, is all that pins what the geometry leaves free "
+        "(a table seen from above: the turn about its normal); kept unless it moves too far or loses fitness (0: never)",
+    )
     release_iterations: int = Field(
         default=5, ge=0,
         description="Texture-less, no prior: this many iterations at the finest scale after the held schedule "

@@ -20,7 +20,10 @@ Where the target's colour carries no information (a texture-less surface: the in
 changes from one voxel to the next) the colour term only adds noise and can pull a good initial
 pose away, so such a target is registered on geometry alone (``sigma = 1``). A result that moves
 much farther than the correspondence distance or loses fitness against its own start is redone
-on geometry alone as well and the better fit is kept. Every result says which path it took.
+on geometry alone as well and the better fit is kept. The other way round, a texture-less fit whose
+geometry leaves a direction (nearly) free (a table seen from above turns about its normal and
+slides along it) is redone with the colour term: the few colour edges such a view has are all
+that pin those directions. Every result says which path it took.
 
 With a :class:`PosePrior` (the robot's forward kinematics) the objective gets the prior's
 Gaussian term ``s^2/2 * e^T Lambda e``, ``e`` = (rotation vector of ``R R_prior^T``, camera
@@ -33,7 +36,7 @@ geometry leaves free (a floor and a wall: sliding along both) it holds the pose.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -62,7 +65,12 @@ __all__ = [
     "prepare_target",
     "se3_exp",
     "thinned",
+    "with_gradients",
 ]
+
+
+# Damping growth (2^k after k refused steps in a row) past which LM stops at the current pose.
+_MAX_RETRY_GROWTH = 2.0**24
 
 
 @dataclass(frozen=True, slots=True)
@@ -286,6 +294,16 @@ def prepare_target(
     )
 
 
+def with_gradients(target: Target, *, knn: int, radius_m: float) -> Target:
+    """``target`` with every point's colour gradient (a texture-less one skipped them)."""
+    if target.gradients.any():
+        return target
+    index = neighbours(target.tree, target.points, k=knn, radius_m=radius_m)
+    gradients = colour_gradients(target.points, target.normals, target.intensity, index)
+    packed = _pack(target.points, target.normals, gradients, target.intensity)
+    return replace(target, gradients=gradients, packed=packed)
+
+
 def thinned(cloud: Cloud, max_points: int | None) -> Cloud:
     """A fixed-seed random pick of about ``max_points`` of ``cloud`` (None: all of it).
 
@@ -357,7 +375,9 @@ class ColouredICP:
     (``colour_kernel`` of the colour residual; 0 disables a kernel), ``max_source_points``
     sub-samples the source at each scale, ``lm_tau`` starts the damping at ``tau * max(diag H)``,
     and a scale is done when a step moves the points by less than ``convergence_factor`` voxels
-    (``|t| + r |omega|``, ``r`` the source's RMS radius).
+    (``|t| + r |omega|``, ``r`` the source's RMS radius). A texture-less fit whose normal
+    equations' condition number exceeds ``degenerate_condition`` (0: never) is redone with colour;
+    the remaining options are those of :class:`telepick.fusion.config.RegistrationConfig`.
     """
 
     def __init__(
@@ -379,6 +399,7 @@ class ColouredICP:
         fallback_motion_factor: float = 3.0,
         fallback_fitness_drop: float = 0.1,
         degeneracy_ratio: float = 0.0,
+        degenerate_condition: float = 0.0,
         release_iterations: int = 0,
         wide_voxel_factor: float = 0.0,
         wide_radius_factor: float = 4.0,
@@ -405,6 +426,7 @@ class ColouredICP:
         self.fallback_motion_factor = fallback_motion_factor
         self.fallback_fitness_drop = fallback_fitness_drop
         self.degeneracy_ratio = degeneracy_ratio
+        self.degenerate_condition = degenerate_condition
         self.release_iterations = release_iterations
         self.wide_voxel_factor = wide_voxel_factor
         self.wide_radius_factor = wide_radius_factor
@@ -493,10 +515,23 @@ class ColouredICP:
         run = dict(levels=levels, max_iterations=max_iterations, prior=prior)
         # Texture-less: nothing but geometry can pin a slide along a crease, so hold what it leaves free.
         result = self._run(sources, targets, start, use_colour=informative, hold_free=not informative, **run)
-        if not informative:
-            return _with_path(result, "geometric:textureless" if self.sigma < 1.0 else "geometric")
-        moved = float(np.linalg.norm(result.target_from_source[:3, 3] - start[:3, 3]))
         limit = self.fallback_motion_factor * self.correspondence_factor * targets[levels[0]].voxel_m
+        if not informative:
+            path = "geometric:textureless" if self.sigma < 1.0 else "geometric"
+            degenerate = 0 < self.degenerate_condition < result.condition_number
+            if not (degenerate and self.sigma < 1.0 and prior is None and np.ptp(finest.intensity) > 0):
+                return _with_path(result, path)
+            # The geometry leaves a direction (nearly) free: the faint colour is all that pins it.
+            coloured = [with_gradients(t, knn=self.knn, radius_m=self.normal_radius_factor * t.voxel_m) for t in targets]
+            rescued = self._run(sources, coloured, start, use_colour=True, **run)
+            moved = float(np.linalg.norm(rescued.target_from_source[:3, 3] - result.target_from_source[:3, 3]))
+            kept = moved <= limit and rescued.fitness >= result.fitness - self.fallback_fitness_drop
+            return _with_path(
+                rescued if kept else result,
+                f"{path}>coloured:degenerate" if kept else f"{path}>coloured:rejected",
+                iterations=result.iterations + rescued.iterations,
+            )
+        moved = float(np.linalg.norm(result.target_from_source[:3, 3] - start[:3, 3]))
         if moved > limit or result.fitness < start_fitness - self.fallback_fitness_drop:
             geometric = self._run(sources, targets, start, use_colour=False, **run)
             better = geometric.fitness >= result.fitness or moved > limit
@@ -692,6 +727,10 @@ class ColouredICP:
                     break
                 mu *= nu
                 nu *= 2.0
+                if nu > _MAX_RETRY_GROWTH:
+                    # Dozens of ever shorter steps and none lowers the cost: this is the minimum
+                    # (an exact fit); more would only overflow the damping.
+                    return pose, iterations, condition, True
             if not accepted:
                 return pose, iterations, condition, False
             if float(np.linalg.norm(xi[3:]) + radius * np.linalg.norm(xi[:3])) < tolerance:
@@ -751,9 +790,14 @@ def _jacobian(p: np.ndarray, direction: np.ndarray) -> np.ndarray:
 
 
 def _balanced_sigma(r_g: np.ndarray, r_c: np.ndarray, colour_confidence: float) -> float:
-    """Inverse-variance balance of the two terms from their median absolute residuals."""
+    """Inverse-variance balance of the two terms from their median absolute residuals.
+
+    The colour spread is at least one 8-bit grey level: where most points sit on flat colour
+    their residuals are exactly 0, and a spread of 0 would hand the whole weight to colour,
+    leaving the depth (which colour cannot see) free.
+    """
     s_g = float(np.median(np.abs(r_g))) + 1e-9
-    s_c = float(np.median(np.abs(r_c))) + 1e-9
+    s_c = max(float(np.median(np.abs(r_c))), 1.0 / 255.0)
     return s_c * s_c / (s_c * s_c + colour_confidence * s_g * s_g)
 
 
@@ -807,6 +851,7 @@ def get_registration(config: RegistrationConfig) -> ColouredICP:
         fallback_motion_factor=config.fallback_motion_factor,
         fallback_fitness_drop=config.fallback_fitness_drop,
         degeneracy_ratio=config.degeneracy_ratio,
+        degenerate_condition=config.degenerate_condition,
         release_iterations=config.release_iterations,
         wide_voxel_factor=config.wide_voxel_factor,
         wide_radius_factor=config.wide_radius_factor,

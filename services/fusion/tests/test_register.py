@@ -222,3 +222,32 @@ def test_the_release_lets_the_rotation_settle_after_a_held_slide() -> None:
     t_released, r_released = errors(released.target_from_source, target_from_source)
     assert r_released <= r_held + 1e-6, (r_held, r_released)
     assert t_released < 0.015 and r_released < 0.5, (t_released, r_released)
+
+
+def test_a_flat_texture_less_view_turns_by_its_few_colour_edges() -> None:
+    """A grey table with three dark tiles seen from above: the geometry leaves the turn about the
+    normal and the slide free, and most points have no texture (the target is texture-less), so
+    the geometric fit keeps the start there; its degenerate normal equations send it to the
+    colour term, whose few edges find the motion."""
+    rng = np.random.default_rng(3)
+    g = np.arange(-0.3, 0.3, 0.004)
+    xx, yy = np.meshgrid(g, g, indexing="ij")
+    grey = np.full(xx.size, 150, np.uint8)
+    for cx, cy in ((-0.15, -0.1), (0.12, 0.05), (-0.02, 0.18)):
+        grey[(np.abs(xx.ravel() - cx) < 0.05) & (np.abs(yy.ravel() - cy) < 0.04)] = 40
+    colours = np.repeat(grey[:, None], 3, axis=1)
+
+    def view() -> Cloud:  # the table at 0.8 m with 1 mm of depth noise
+        depth = 0.8 + rng.normal(0.0, 1e-3, xx.size)
+        return Cloud(np.column_stack([xx.ravel(), yy.ravel(), depth]), colours, None, np.zeros(3))
+
+    target_from_source = se3_exp(np.array([0.0, 0.0, np.radians(2.0), 0.008, -0.005, 0.0]))
+    target, source = view(), view().transformed(np.linalg.inv(target_from_source))
+    rescued = get_registration(RegistrationConfig()).register(source, target)
+    geometric = get_registration(RegistrationConfig(degenerate_condition=0)).register(source, target)
+    assert geometric.path == "geometric:textureless" and geometric.condition_number > 1e4
+    assert rescued.path == "geometric:textureless>coloured:degenerate"
+    t_geometric, r_geometric = errors(geometric.target_from_source, target_from_source)
+    t_rescued, r_rescued = errors(rescued.target_from_source, target_from_source)
+    assert r_geometric > 1.5 and t_geometric > 5e-3  # the free directions stayed at the start
+    assert r_rescued < 0.3 and t_rescued < 3e-3, (t_rescued, r_rescued)
