@@ -162,6 +162,17 @@ class ModelConfig(_Section):
         "dedup_radius_m apart, so finer voxels hold one point each, average none of its noise, and bend the fit "
         "(a frame target keeps registration.voxel_sizes_m)",
     )
+    target_model_normals: bool = Field(
+        default=False,
+        description="Register against the model's own normals (one frame's narrow fit each); False: the target's "
+        "normals are fitted on the model crop as on a frame (wide where planar, narrow at edges)",
+    )
+    target_radius_factor: float | None = Field(
+        default=3.0, gt=0,
+        description="x voxel = neighbour radius of the model target's normals and colour gradients (None: "
+        "registration.normal_radius_factor). Dedup keeps about 6 in 10 of a frame's voxels, so 2 voxels hold "
+        "too few neighbours for an unbiased fit",
+    )
     target_margin_m: float = Field(default=0.1, ge=0, description="Model crop margin around the frame")
     target_reuse_translation_m: float = Field(
         default=0.1, ge=0, description="The prepared target is reused while the camera moved less than this"

@@ -297,7 +297,14 @@ class Fusion:
         # Cut wider than one frame needs, so that it covers the views of the next frames too.
         pad_px = max(frame.intrinsics.fx, frame.intrinsics.fy) * np.tan(np.radians(m.target_reuse_rotation_deg))
         crop = self._visible(guess, frame, margin_m=m.target_margin_m + m.target_reuse_translation_m, pad_px=pad_px)
-        self._prepared = _PreparedTarget(icp.pyramid(crop), guess.copy(), self.model.generation, len(self.model))
+        if not m.target_model_normals:
+            # The model's normals are one frame's narrow fit (10 neighbours at 1 cm: noisy); on the
+            # model's sparse, uneven points the pairs' tangential offsets leak through that noise
+            # into the point-to-plane residual as a bias (living room: 0.69 -> 0.17 mm RPE with
+            # the target's own wide/narrow fit, see model.target_radius_factor).
+            crop = Cloud(crop.points, crop.colours, None, crop.viewpoint)
+        pyramid = icp.pyramid(crop, normal_radius_factor=m.target_radius_factor)
+        self._prepared = _PreparedTarget(pyramid, guess.copy(), self.model.generation, len(self.model))
         self.target_builds += 1
         return self._prepared.pyramid
 

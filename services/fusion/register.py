@@ -195,17 +195,20 @@ def colour_gradients(
     index: np.ndarray,
     *,
     rows: np.ndarray | None = None,
+    rows_index: bool = False,
 ) -> np.ndarray:
     """Per-point gradient ``d`` of ``values`` on each point's tangent plane, from its neighbours.
 
     Least squares over the neighbours ``j`` of ``q``: ``values_j - values_q ~ d . P(q_j - q)``,
     ``P`` the projection on the tangent plane, with ``d . n = 0`` enforced by a weighted row
     (as Park et al. do), solved in closed form per point. ``rows`` limits it to those points
-    (their gradients, in that order).
+    (their gradients, in that order); ``index`` then lists the neighbours of every point, or of
+    those rows alone with ``rows_index``.
     """
     centres, own = points, values
     if rows is not None:
-        centres, normals, own, index = points[rows], normals[rows], values[rows], index[rows]
+        centres, normals, own = points[rows], normals[rows], values[rows]
+        index = index if rows_index else index[rows]
     nx, ny, nz = normals[:, 0:1], normals[:, 1:2], normals[:, 2:3]
     ox, oy, oz = (points[:, axis][index] - centres[:, axis : axis + 1] for axis in range(3))
     along = ox * nx + oy * ny + oz * nz
@@ -259,7 +262,11 @@ def prepare_target(
     points = down.points
     tree = cKDTree(points, balanced_tree=False, compact_nodes=False)
     normals = down.normals
-    index = neighbours(tree, points, k=knn, radius_m=normal_radius_factor * voxel_m)
+    radius = normal_radius_factor * voxel_m
+    # Every point's neighbours only when normals are fitted or all gradients are: a target with
+    # normals that fails the texture test (a coarse level, a texture-less model) needs none
+    # but the sample's.
+    index = neighbours(tree, points, k=knn, radius_m=radius) if normals is None else None
     if normals is None and wide_voxel_factor > 0:
         # The wide fit on a copy at coarser voxels (a few times fewer points, so a few times
         # cheaper than as many neighbours at this scale), read at each point's nearest one.
@@ -284,8 +291,13 @@ def prepare_target(
         sample = None
         if texture_sample and len(points) > texture_sample:
             sample = np.random.default_rng(0).choice(len(points), texture_sample, replace=False)
-            texture = _texture(colour_gradients(points, normals, values, index, rows=sample), voxel_m)
+            near = index[sample] if index is not None else neighbours(
+                tree, points[sample], k=knn, radius_m=radius, self_index=sample
+            )
+            texture = _texture(colour_gradients(points, normals, values, near, rows=sample, rows_index=True), voxel_m)
         if sample is None or texture >= texture_threshold:
+            if index is None:
+                index = neighbours(tree, points, k=knn, radius_m=radius)
             gradients = colour_gradients(points, normals, values, index)
             texture = _texture(gradients, voxel_m)
     return Target(
@@ -330,9 +342,10 @@ class TargetPyramid(Sequence[Target]):
     scales never pays for the coarse ones. A pyramid can be kept and reused for many sources.
     """
 
-    def __init__(self, icp: ColouredICP, cloud: Cloud) -> None:
+    def __init__(self, icp: ColouredICP, cloud: Cloud, *, normal_radius_factor: float | None = None) -> None:
         self.cloud = cloud
         self._icp = icp
+        self._radius_factor = normal_radius_factor  # None: the ICP's
         self._voxels = sorted((s.voxel_m for s in icp.scales), reverse=True)  # coarsest first
         self._levels: dict[int, Target] = {}
 
@@ -354,7 +367,9 @@ class TargetPyramid(Sequence[Target]):
                 below = self._levels[finer]
                 level = Cloud(below.points, _colours_of(self.cloud, below), below.normals, self.cloud.viewpoint)
                 with_gradients = self._levels[len(self) - 1].colour_informative
-            self._levels[i] = self._icp._prepare(level, self._voxels[i], with_gradients=with_gradients)
+            self._levels[i] = self._icp._prepare(
+                level, self._voxels[i], with_gradients=with_gradients, normal_radius_factor=self._radius_factor
+            )
         return self._levels[i]
 
     @property
@@ -438,9 +453,13 @@ class ColouredICP:
         """The target pyramid of ``cloud``, coarsest first; each level from the finer one."""
         return list(TargetPyramid(self, cloud))
 
-    def pyramid(self, cloud: Cloud) -> TargetPyramid:
-        """The target pyramid of ``cloud``, levels prepared on first use (keep it to reuse it)."""
-        return TargetPyramid(self, cloud)
+    def pyramid(self, cloud: Cloud, *, normal_radius_factor: float | None = None) -> TargetPyramid:
+        """The target pyramid of ``cloud``, levels prepared on first use (keep it to reuse it).
+
+        ``normal_radius_factor`` replaces the ICP's neighbour radius (x voxel) of the normals and
+        colour gradients, for a cloud sparser than a voxel grid (a fused model).
+        """
+        return TargetPyramid(self, cloud, normal_radius_factor=normal_radius_factor)
 
     def prepare_sources(
         self, cloud: Cloud, *, max_points: int | None = None, voxel_m: float | None = None
@@ -544,12 +563,14 @@ class ColouredICP:
         return result
 
     # Private interface ----------------------------------------------------------------------
-    def _prepare(self, cloud: Cloud, voxel_m: float, *, with_gradients: bool = True) -> Target:
+    def _prepare(
+        self, cloud: Cloud, voxel_m: float, *, with_gradients: bool = True, normal_radius_factor: float | None = None
+    ) -> Target:
         return prepare_target(
             cloud,
             voxel_m=voxel_m,
             knn=self.knn,
-            normal_radius_factor=self.normal_radius_factor,
+            normal_radius_factor=normal_radius_factor or self.normal_radius_factor,
             texture_threshold=self.texture_threshold,
             wide_voxel_factor=self.wide_voxel_factor,
             wide_radius_factor=self.wide_radius_factor,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from telepick.datasets import load_frame
 from telepick.fusion.cloud import Cloud, intensity
@@ -251,3 +252,30 @@ def test_a_flat_texture_less_view_turns_by_its_few_colour_edges() -> None:
     t_rescued, r_rescued = errors(rescued.target_from_source, target_from_source)
     assert r_geometric > 1.5 and t_geometric > 5e-3  # the free directions stayed at the start
     assert r_rescued < 0.3 and t_rescued < 3e-3, (t_rescued, r_rescued)
+
+
+def test_a_target_with_normals_fits_only_the_neighbours_it_reads() -> None:
+    """Normals given (a coarse pyramid level, a model): the texture test's neighbours are the
+    sample's alone, and a textured target still gets every point's gradients as a full fit would."""
+    from telepick.fusion.normals import neighbours
+    from telepick.fusion.register import prepare_target
+    from telepick.fusion.voxelize import voxel_down_sample
+
+    rng = np.random.default_rng(10)
+    xy = rng.uniform(-0.3, 0.3, size=(40000, 2))
+    points = np.column_stack([xy, 0.8 + 0.02 * np.sin(xy[:, 1] * 10.0)])
+    normals = np.tile([0.0, 0.0, -1.0], (len(points), 1))
+    stripes = ((np.sin(xy[:, 0] * 60.0) > 0) * 200 + 20).astype(np.uint8)
+    cloud = Cloud(points, np.repeat(stripes[:, None], 3, axis=1), normals, np.zeros(3))
+    target = prepare_target(cloud, voxel_m=0.01, knn=10, texture_sample=500)
+    down = voxel_down_sample(cloud, 0.01)
+    tree = cKDTree(down.points)
+    index = neighbours(tree, down.points, k=10, radius_m=0.02)
+    full = colour_gradients(down.points, down.normals, down.intensity(), index)
+    assert target.colour_informative
+    np.testing.assert_allclose(target.gradients, full)
+    rows = np.arange(0, len(down), 7)
+    np.testing.assert_allclose(
+        colour_gradients(down.points, down.normals, down.intensity(), index[rows], rows=rows, rows_index=True),
+        full[rows],
+    )

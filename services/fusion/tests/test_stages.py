@@ -204,3 +204,46 @@ def test_registration_against_the_model_runs_no_finer_than_its_spacing() -> None
     frame_target = FusionSettings(model={"target": "frame"})
     frame_scales = [s.voxel_m for s in Fusion(frame_target).registration.scales]
     assert frame_scales == frame_target.registration.voxel_sizes_m
+
+
+def test_the_model_target_fits_its_own_normals(livingroom) -> None:
+    """The prepared target of the model does not read the model's stored normals (one frame's
+    narrow fit each): corrupting them changes nothing, unless target_model_normals asks for them."""
+    from telepick.fusion.config import FusionSettings
+    from telepick.fusion.fusion import Fusion
+
+    frame = load_frame(livingroom, 0)
+    finest = []
+    for keep in (False, True):
+        fusion = Fusion(FusionSettings(model={"target_model_normals": keep}), use_prior=False)
+        assert fusion.register_frame(frame).ok
+        before = fusion._targets(fusion.registration, np.eye(4), frame)[-1].normals.copy()
+        fusion.model._normals[: len(fusion.model)] = np.random.default_rng(3).normal(size=(len(fusion.model), 3))
+        fusion._prepared = None
+        after = fusion._targets(fusion.registration, np.eye(4), frame)[-1].normals
+        finest.append(np.array_equal(before, after))
+    assert finest == [True, False]
+
+
+def test_frame_to_model_on_the_living_room_is_sub_millimetre_per_frame(livingroom) -> None:
+    """Frames 0-4 (the ground truth there is) registered to the model built so far, no prior.
+    With the model's own normals the target bent each frame's fit by 0.3-1 mm (0.70 mm RPE);
+    with normals fitted on the model crop 0.17 mm (Open3D's coloured ICP: 0.31 mm)."""
+    from telepick.fusion.config import FusionSettings
+    from telepick.fusion.fusion import Fusion
+
+    def rpe(settings: FusionSettings) -> tuple[float, float]:
+        fusion = Fusion(settings, use_prior=False)
+        poses, truth = [], []
+        for index in range(5):
+            stats = fusion.register_frame(load_frame(livingroom, index))
+            assert stats.ok, stats.reason
+            poses.append(np.asarray(stats.world_from_camera))
+            truth.append(livingroom.groundtruth[livingroom.frames[index].timestamp])
+        error = rpe_from_trajectories(np.array(truth), np.array(poses))
+        return error.translation_rmse_m, error.rotation_rmse_deg
+
+    translation, rotation = rpe(FusionSettings())
+    assert translation < 0.0003 and rotation < 0.01, (translation, rotation)
+    translation_own, _ = rpe(FusionSettings(model={"target_model_normals": True}))
+    assert translation_own > 1.5 * translation, (translation_own, translation)
