@@ -29,6 +29,7 @@ from .grouping import apply_poses, kabsch
 __all__ = [
     "axis_rotations",
     "batched_icp",
+    "facing_centres",
     "hull_points",
     "initial_poses",
     "rest_rotations",
@@ -117,6 +118,52 @@ def _yaw(angles: np.ndarray) -> np.ndarray:
     return out
 
 
+def facing_centres(
+    rotations: np.ndarray,
+    points: np.ndarray,
+    normals: np.ndarray,
+    towards: np.ndarray,
+    *,
+    cell_m: float,
+) -> np.ndarray:
+    """Per rotation ``(H, 3)``, model frame: the centroid of the template points the sensor
+    sees at that rotation (``towards``: unit direction from the object to the sensor).
+
+    Seen: facing the sensor and in front in an orthographic depth buffer of ``cell_m`` cells
+    (the part is small against its distance), so the part's inner and hidden faces do not
+    count. Where nothing is seen, the points' centroid.
+    """
+    rotations = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
+    h, m = len(rotations), len(points)
+    out = np.broadcast_to(points.mean(axis=0), (h, 3)).copy()
+    if not h or not m:
+        return out
+    local = np.einsum("hji,j->hi", rotations, towards)  # the sensor's direction in each model frame
+    helper = np.where(np.abs(local[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    e1 = np.cross(local, helper)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    e2 = np.cross(local, e1)
+    depth = -(points @ local.T)  # (M, H): nearer the sensor is smaller
+    u = np.floor(points @ e1.T / cell_m).astype(np.int64)
+    w = np.floor(points @ e2.T / cell_m).astype(np.int64)
+    span = int(max(u.max() - u.min(), w.max() - w.min())) + 1
+    key = (np.arange(h)[None, :] * span + (u - u.min())) * span + (w - w.min())
+    key, depth = key.ravel(), depth.ravel()
+    # One sort by cell, then depth (a fraction below 1 added to the cell's number): half a lexsort's time.
+    low, high = float(depth.min()), float(depth.max())
+    order = np.argsort(key + (depth - low) / (1.01 * (high - low) + 1e-12))
+    first = np.r_[True, key[order][1:] != key[order][:-1]]
+    group = np.cumsum(first) - 1
+    front = np.empty(len(key))
+    front[order] = depth[order][first][group]  # each cell's nearest depth, at every point of it
+    # Within a cell's depth of its front: a tilted face spans about that much in one cell.
+    seen = (depth <= front + cell_m).reshape(m, h) & (normals @ local.T > 0.1)
+    count = seen.sum(axis=0)
+    some = count > 0
+    out[some] = (seen.T.astype(float) @ points)[some] / count[some, None]
+    return out
+
+
 def initial_poses(
     cluster: np.ndarray,
     template: np.ndarray,
@@ -125,23 +172,46 @@ def initial_poses(
     plane: np.ndarray | None,
     yaws: int,
     hull: np.ndarray | None = None,
+    normals: np.ndarray | None = None,
+    viewpoint: np.ndarray | None = None,
+    facing_cell_m: float = 0.008,
+    facing: np.ndarray | None = None,
 ) -> np.ndarray:
     """Candidate ``scene_from_model`` poses (H, 4, 4) of a template on a cluster (module doc).
 
     ``hull`` (the template's convex hull vertices, :func:`hull_points`) is where the lowest
     point of a posed template is looked for: the same point as among all of them (a linear
     function's minimum over a point set lies on its hull), in far fewer products.
+
+    With the template's ``normals`` and the sensor's ``viewpoint`` (a single view), each pose
+    puts the centroid of the model's side the sensor sees (:func:`facing_centres`, in
+    ``facing_cell_m`` cells; of the points ``facing``, which ``normals`` belong to, else of
+    ``template``), not the model's centroid, on the
+    cluster's: a single view sees only that side, and centring the whole model on it leaves
+    the pose half the part's depth too near the sensor (1.5-2 cm on the twin's parts), outside
+    the batched ICP's reach.
     """
     c_centre, c_axes = principal_frame(cluster)
     t_centre, t_axes = principal_frame(template)
-    rotations = [c_axes @ s @ t_axes.T for s in axis_rotations()]
-    translations = [c_centre - r @ t_centre for r in rotations]
+    rotations = np.array([c_axes @ s @ t_axes.T for s in axis_rotations()])
+    towards = None
+    if normals is not None and viewpoint is not None and np.linalg.norm(viewpoint - c_centre) > 1e-6:
+        towards = (viewpoint - c_centre) / np.linalg.norm(viewpoint - c_centre)
+
+    def anchors(r: np.ndarray) -> np.ndarray:
+        if towards is None:
+            return np.broadcast_to(t_centre, (len(r), 3))
+        return facing_centres(r, template if facing is None else facing, normals, towards, cell_m=facing_cell_m)
+
+    translations = list(c_centre - np.einsum("hij,hj->hi", rotations, anchors(rotations)))
+    rotations = list(rotations)
     if plane is not None and len(rests):
         up, offset = plane[:3], plane[3]
         align = _rotation_to(np.array([0.0, 0.0, 1.0]), up)
         turns = _yaw(np.arange(yaws) * 2 * np.pi / yaws)
         r = np.einsum("ij,yjk,fkl->yfil", align, turns, rests).reshape(-1, 3, 3)
-        t0 = c_centre - r @ t_centre
+        # (Along the plane's normal the lift below decides; the anchor sets the rest.)
+        t0 = c_centre - np.einsum("hij,hj->hi", r, anchors(r))
         # Lowest point on the plane: the heights of the posed template along the plane normal.
         lowest = template if hull is None else hull
         heights = np.einsum("hij,mj->hmi", r, lowest) @ up  # (H, M)

@@ -136,6 +136,10 @@ class DetectionConfig(_Section):
     )
     cluster_points: int = Field(default=150, ge=10, description="Cluster points the batched ICP uses")
     cluster_yaws: int = Field(default=12, ge=1, description="Yaws tried per resting face")
+    cluster_facing_cell_m: float = Field(
+        default=0.008, ge=0,
+        description="Single views: start poses centre the model's side the sensor sees (depth buffer in cells this large) on the cluster (0: the model's centroid)",
+    )
     cluster_icp_thresholds_m: list[float] = Field(
         default=[0.03, 0.02, 0.015, 0.01, 0.008, 0.006, 0.005, 0.005], min_length=1,
         description="Pairing distance per batched ICP iteration",

@@ -148,6 +148,7 @@ class Found:
     explained: float = 0.0  # mean over that cluster's points of 1 - distance / explained_m (>= 0)
     seen: float = 0.0  # share of the model's points the sensor could see that are supported (fitness without a view)
     through: float = 0.0  # share of those points where the sensor saw past the model's surface
+    viewed: bool = False  # judged by what one sensor saw (seen and through are the view's)
 
 
 def _blas(method: Callable[..., Any]) -> Callable[..., Any]:
@@ -490,9 +491,12 @@ class Detector:
                 continue
             pick = members if len(members) <= c.cluster_points else rng.choice(members, c.cluster_points, replace=False)
             cluster = scene.points[pick]
+            facing, facing_normals = self._facing_points(template)
             poses = initial_poses(
                 cluster, template.points, template.rests if template.rests is not None else np.zeros((0, 3, 3)),
                 plane=scene.plane, yaws=c.cluster_yaws, hull=self._hull(template),
+                normals=facing_normals if c.cluster_facing_cell_m > 0 else None, viewpoint=scene.viewpoint,
+                facing_cell_m=c.cluster_facing_cell_m, facing=facing,
             )  # fmt: skip
             view = None
             if c.cluster_view_ranking and scene.viewpoint is not None:
@@ -714,6 +718,15 @@ class Detector:
             hull = template.cache["hull"] = hull_points(template.points)
         return hull
 
+    def _facing_points(self, template: PreparedTemplate) -> tuple[np.ndarray, np.ndarray]:
+        """The template's points and normals on a grid of 0.6 facing cells (found once):
+        enough to fill the start poses' depth buffers, a fraction of the points to sort."""
+        out = template.cache.get("facing")
+        if out is None:
+            pick = grid_subsample(template.points, 0.6 * self.config.cluster_facing_cell_m)
+            out = template.cache["facing"] = (template.points[pick], template.normals[pick])
+        return out
+
     @staticmethod
     def _fine_tree(template: PreparedTemplate) -> cKDTree:
         """A k-d tree of the template at the refinement voxel (built once)."""
@@ -848,13 +861,17 @@ class Detector:
             explained,
             seen,
             through,
+            evidence is not None,
         )
 
 
 def _choice(found: Found) -> float:
     """How well an instance explains its cluster: its support x how closely it explains the
-    cluster's points (soft, so a pose a few mm better wins over its near-symmetric twin)."""
-    return found.score * (found.explained if found.cluster >= 0 else 1.0)
+    cluster's points (soft, so a pose a few mm better wins over its near-symmetric twin) x, in a
+    single view, the share of the model's visible surface the scene supports (support alone
+    favours the larger template, and the twin that predicts more surface than was seen)."""
+    share = found.explained if found.cluster >= 0 else 1.0
+    return found.score * share * (found.seen if found.viewed else 1.0)
 
 
 def near_symmetries(points: np.ndarray, tree: cKDTree, factor: float, count: int) -> np.ndarray:

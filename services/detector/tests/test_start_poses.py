@@ -1,0 +1,86 @@
+"""Single views: the cluster generator's start poses centre the side the sensor sees, and the
+choice between explanations of one cluster counts the visible model surface the scene supports."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from telepick.detector.clusters import facing_centres, initial_poses, rest_rotations
+from telepick.detector.detector import Found, _choice
+
+
+def _box_surface(size: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points and outward normals on a box's faces (centred on the origin), ``step`` apart."""
+    points, normals = [], []
+    for axis in range(3):
+        u, v = [a for a in range(3) if a != axis]
+        gu = np.arange(-size[u] / 2, size[u] / 2 + 1e-9, step)
+        gv = np.arange(-size[v] / 2, size[v] / 2 + 1e-9, step)
+        uu, vv = np.meshgrid(gu, gv, indexing="ij")
+        for sign in (-1.0, 1.0):
+            p = np.zeros((uu.size, 3))
+            p[:, u], p[:, v], p[:, axis] = uu.ravel(), vv.ravel(), sign * size[axis] / 2
+            n = np.zeros_like(p)
+            n[:, axis] = sign
+            points.append(p)
+            normals.append(n)
+    return np.vstack(points), np.vstack(normals)
+
+
+def _centre_errors(poses: np.ndarray, truth_centre: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """Model-centre errors of the start poses that lay the box as it truly lies (its extents
+    along the world axes as the truth's: a box's symmetric twins count too)."""
+    extents = np.abs(poses[:, :3, :3]) @ size
+    same = np.all(np.abs(extents - size) < 1e-3, axis=1)
+    assert same.any()
+    return np.linalg.norm(poses[same, :3, 3] - truth_centre, axis=1)  # the model's centre is its origin
+
+
+def test_start_poses_centre_the_seen_side_of_a_part_on_its_cluster() -> None:
+    """A box on the table seen from one side shows its top and one side face: the cluster's
+    centroid lies 1 cm nearer the sensor than the box's centre. With the viewpoint the best
+    resting start pose has its centre within 2 mm of the truth, without it over 8 mm off."""
+    size = np.array([0.06, 0.04, 0.04])
+    box, normals = _box_surface(size, 0.002)
+    centre = np.array([0.1, 0.0, size[2] / 2])
+    viewpoint = np.array([0.6, 0.0, 0.4])
+    seen = (normals @ np.array([0.8, 0.0, 0.6])) > 0.3  # the top and the +x face
+    cluster = box[seen] + centre
+    plane = np.array([0.0, 0.0, 1.0, 0.0])
+    rests = rest_rotations(box)
+    args = dict(plane=plane, yaws=4)
+    blind = initial_poses(cluster, box, rests, **args)
+    seeing = initial_poses(cluster, box, rests, **args, normals=normals, viewpoint=viewpoint, facing_cell_m=0.008)
+    assert len(blind) == len(seeing)
+    assert _centre_errors(blind, centre, size).min() > 0.008
+    assert _centre_errors(seeing, centre, size).min() < 0.002
+
+
+def test_facing_centres_leave_out_the_hidden_side() -> None:
+    """An L of two plates seen along +z from above: the lower plate's part under the upper one
+    faces the sensor but is hidden; the depth buffer leaves it out."""
+    step = 0.002
+    g = np.arange(0.0, 0.04 + 1e-9, step)
+    xx, yy = np.meshgrid(g, g, indexing="ij")
+    lower = np.c_[xx.ravel(), yy.ravel(), np.zeros(xx.size)]
+    upper = lower[lower[:, 0] <= 0.02] + [0.0, 0.0, 0.02]  # covers the lower plate's x <= 2 cm
+    points = np.vstack([lower, upper])
+    normals = np.tile([0.0, 0.0, 1.0], (len(points), 1))
+    centre = facing_centres(np.eye(3)[None], points, normals, np.array([0.0, 0.0, 1.0]), cell_m=0.004)[0]
+    expected = np.vstack([lower[lower[:, 0] > 0.02 + step / 2], upper]).mean(axis=0)
+    assert np.linalg.norm(centre - expected) < 0.003
+    assert np.linalg.norm(centre - points.mean(axis=0)) > 0.004  # what facing alone gives: 5 mm off
+
+
+def _found(seen: float, viewed: bool) -> Found:
+    return Found(
+        "part", np.eye(4), 100.0, 0.3, 0.002, 100, 0.0, np.zeros(3), np.ones(3), np.arange(3),
+        cluster=0, coverage=0.9, explained=0.7, seen=seen, through=0.0, viewed=viewed,
+    )  # fmt: skip
+
+
+def test_choice_in_a_single_view_prefers_the_supported_visible_surface() -> None:
+    """Same support and cluster share: in a single view the explanation whose visible surface
+    the scene supports more wins; without a view the share is not used."""
+    assert _choice(_found(0.85, True)) > _choice(_found(0.6, True))
+    assert _choice(_found(0.85, False)) == _choice(_found(0.6, False))
