@@ -9,24 +9,6 @@ from telepick.detector.clusters import facing_centres, initial_poses, rest_rotat
 from telepick.detector.detector import Found, _choice
 
 
-def _box_surface(size: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
-    """Points and outward normals on a box's faces (centred on the origin), ``step`` apart."""
-    points, normals = [], []
-    for axis in range(3):
-        u, v = [a for a in range(3) if a != axis]
-        gu = np.arange(-size[u] / 2, size[u] / 2 + 1e-9, step)
-        gv = np.arange(-size[v] / 2, size[v] / 2 + 1e-9, step)
-        uu, vv = np.meshgrid(gu, gv, indexing="ij")
-        for sign in (-1.0, 1.0):
-            p = np.zeros((uu.size, 3))
-            p[:, u], p[:, v], p[:, axis] = uu.ravel(), vv.ravel(), sign * size[axis] / 2
-            n = np.zeros_like(p)
-            n[:, axis] = sign
-            points.append(p)
-            normals.append(n)
-    return np.vstack(points), np.vstack(normals)
-
-
 def _centre_errors(poses: np.ndarray, truth_centre: np.ndarray, size: np.ndarray) -> np.ndarray:
     """Model-centre errors of the start poses that lay the box as it truly lies (its extents
     along the world axes as the truth's: a box's symmetric twins count too)."""
@@ -36,12 +18,12 @@ def _centre_errors(poses: np.ndarray, truth_centre: np.ndarray, size: np.ndarray
     return np.linalg.norm(poses[same, :3, 3] - truth_centre, axis=1)  # the model's centre is its origin
 
 
-def test_start_poses_centre_the_seen_side_of_a_part_on_its_cluster() -> None:
+def test_start_poses_centre_the_seen_side_of_a_part_on_its_cluster(box_surface) -> None:
     """A box on the table seen from one side shows its top and one side face: the cluster's
     centroid lies 1 cm nearer the sensor than the box's centre. With the viewpoint the best
     resting start pose has its centre within 2 mm of the truth, without it over 8 mm off."""
     size = np.array([0.06, 0.04, 0.04])
-    box, normals = _box_surface(size, 0.002)
+    box, normals = box_surface(size, 0.002)
     centre = np.array([0.1, 0.0, size[2] / 2])
     viewpoint = np.array([0.6, 0.0, 0.4])
     seen = (normals @ np.array([0.8, 0.0, 0.6])) > 0.3  # the top and the +x face

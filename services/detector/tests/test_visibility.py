@@ -59,25 +59,7 @@ def test_occluded_part_is_judged_by_its_visible_side() -> None:
     assert checked >= 2
 
 
-def _box_surface(size: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
-    """Points and outward normals on a box's faces (centred on the origin), ``step`` apart."""
-    points, normals = [], []
-    for axis in range(3):
-        u, v = [a for a in range(3) if a != axis]
-        gu = np.arange(-size[u] / 2, size[u] / 2 + 1e-9, step)
-        gv = np.arange(-size[v] / 2, size[v] / 2 + 1e-9, step)
-        uu, vv = np.meshgrid(gu, gv, indexing="ij")
-        for sign in (-1.0, 1.0):
-            p = np.zeros((uu.size, 3))
-            p[:, u], p[:, v], p[:, axis] = uu.ravel(), vv.ravel(), sign * size[axis] / 2
-            n = np.zeros_like(p)
-            n[:, axis] = sign
-            points.append(p)
-            normals.append(n)
-    return np.vstack(points), np.vstack(normals)
-
-
-def test_view_evidence_breaks_the_batched_icp_tie_of_a_pose_lifted_onto_its_bottom_face() -> None:
+def test_view_evidence_breaks_the_batched_icp_tie_of_a_pose_lifted_onto_its_bottom_face(box_surface) -> None:
     """A flat box seen from straight above shows only its top face: the box resting on the table
     and the box lifted by its height (its bottom face on those points) explain them equally
     well; what the sensor could see of the model ranks the resting one first."""
@@ -98,7 +80,7 @@ def test_view_evidence_breaks_the_batched_icp_tie_of_a_pose_lifted_onto_its_bott
     normals = np.tile([0.0, 0.0, 1.0], (len(points), 1))
     scene = detector.prepare_scene(points, normals=normals, viewpoint=np.array([0.0, 0.0, 0.6]))
     assert scene.viewpoint is not None and scene.plane is not None
-    box, box_normals = _box_surface(size, 0.002)
+    box, box_normals = box_surface(size, 0.002)
     template = detector.prepare_template("box", box, normals=box_normals, describe=False)
     resting, lifted = np.eye(4), np.eye(4)
     resting[2, 3], lifted[2, 3] = size[2] / 2, 1.5 * size[2]
