@@ -10,6 +10,11 @@ object's diameter. Printed: recall, precision, mean translation/rotation error o
 ones and time per scene for both methods, the paper's Table 1 in form (keypoints on model and
 scene, ISS vs Harris-3D), and with ``--instances N`` the time of a 10-template request shared by
 N worker processes against one (shared as the service shares it: by cost, ``sharing.deal``).
+
+The per-scene times are one detector's, on ``DetectionConfig.workers`` threads (default 2).
+The scale-out runs its instances with ``workers=1`` each (one instance per core, as it is
+deployed), so that it measures how well a request's templates are shared among instances, not
+an instance's own threads.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from telepick.objectdb.files import load_model
 from telepick.robot.assets import asset_path, object_catalogue, read_mesh
 from telepick.transforms import rotation_angle_deg
 
+from .config import DetectionConfig
 from .detector import Detector
 from .keypoints import iss_keypoints
 from .scenes import TwinScene, make_scene
@@ -230,6 +236,7 @@ def _templates(names: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
 
 
 SCALE_OUT_REPEATS = 3
+SCALE_OUT_WORKERS = 1  # threads per scale-out instance: one instance per core
 
 
 def _detect_share(args: tuple) -> float:
@@ -237,7 +244,7 @@ def _detect_share(args: tuple) -> float:
     the CPU time it took."""
     start = time.process_time()
     points, colours, normals, names = args
-    detector = Detector()
+    detector = Detector(DetectionConfig(workers=SCALE_OUT_WORKERS))
     scene = detector.prepare_scene(points, colours=colours, normals=normals)
     templates = _templates(sorted(set(names)))
     prepared = [detector.prepare_template(n, *templates[n][:1], normals=templates[n][1]) for n in names]
@@ -317,7 +324,7 @@ def run_bench(*, as_json: bool = False, scenes: int = 4, instances: int = 1, bas
         timings = {n: float(np.median(t)) for n, t in runs.items()}
         cpu_s = {n: float(np.median(t)) for n, t in cpu.items()}
         out["scale_out"] = {"templates": len(names), "seconds": timings, "speed_up": timings[1] / timings[instances],
-                            "runs": runs, "cpu_seconds": cpu_s, "cpu_speed_up": cpu_s[1] / cpu_s[instances],
+                            "workers_per_instance": SCALE_OUT_WORKERS, "runs": runs, "cpu_seconds": cpu_s, "cpu_speed_up": cpu_s[1] / cpu_s[instances],
                             "shares": [sorted(s) for s in deal(names, [f"{i:03d}" for i in range(instances)], costs).values()]}
     if as_json:
         print(json.dumps(out, indent=1))

@@ -32,6 +32,14 @@ class DetectionConfig(_Section):
         default=1, ge=0,
         description="BLAS threads while detecting (0: as they are): its products are small, threads only wait",
     )
+    workers: int = Field(
+        default=2, ge=1,
+        description="Threads one detection runs its templates on (same result as 1; one instance per core: set 1)",
+    )
+    open3d_threads: int = Field(
+        default=1, ge=0,
+        description="Open3D's threads in its ICP (0: as they are); 1 makes its poses the same every run",
+    )
     normal_radius_m: float = Field(default=0.012, gt=0)
     normal_knn: int = Field(default=16, ge=3)
     workspace_min_m: list[float] | None = Field(
@@ -167,6 +175,11 @@ class DetectionConfig(_Section):
         default=0.1, ge=0, le=1, description="Refined only within this of the best coarse pose's cluster share"
     )
     cluster_refine_iterations: int = Field(default=20, ge=1, description="Iterations per stage")
+    viewpoint_refine: bool = Field(
+        default=True,
+        description="Single views: refine the normals' estimate of the sensor to the position that sees one depth layer",
+    )
+    viewpoint_refine_sample: int = Field(default=6000, ge=0, description="Points the refinement uses (0: all)")
 
 
 class ScaleOutConfig(_Section):

@@ -29,9 +29,12 @@ model (a soft share, so the better of two near-symmetric twins wins).
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Hashable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -71,6 +74,61 @@ __all__ = ["Detector", "Found", "PreparedScene", "PreparedTemplate", "grid_subsa
 # Template costs in units of one working point's detection (see Detector.template_cost).
 DETECT_FIXED = 600.0
 PREPARE_FACTOR = 0.65
+
+_T = TypeVar("_T")
+_LOCKS = "locks"  # the key of a cache's per-key locks (see _once)
+_guard = threading.Lock()
+
+
+def _once(cache: dict, key: Hashable, make: Callable[[], _T]) -> _T:
+    """``cache[key]``, made by the first thread that asks; one that asks meanwhile waits for it.
+
+    A scene's and a template's caches are shared by the threads of one detection (and by
+    detections on other threads, e.g. the service's shares): made twice would cost twice, and
+    a pyramid filled by two threads at once would not be safe.
+    """
+    try:
+        return cache[key]
+    except KeyError:
+        pass
+    with _guard:
+        lock = cache.setdefault(_LOCKS, {}).setdefault(key, threading.Lock())
+    with lock:
+        if key not in cache:
+            cache[key] = make()
+        return cache[key]
+
+
+_open3d_depth = 0
+_open3d_saved = 0
+
+
+@contextmanager
+def _open3d_threads(count: int) -> Iterator[None]:
+    """Run the block with Open3D's thread count at ``count`` (0: as it is); re-entrant from any
+    thread, the last block out restores what the first found (the count is process-wide).
+
+    Its ICP sums its normal equations over its threads in whichever order they finish: poses
+    differed in the last bits from run to run, and the detector's own threads use the cores.
+    """
+    global _open3d_depth, _open3d_saved
+    if count <= 0:
+        yield
+        return
+    import open3d as o3d
+
+    with _guard:
+        if _open3d_depth == 0:
+            _open3d_saved = int(o3d.utility.get_max_threads())
+            o3d.utility.set_max_threads(count)
+        _open3d_depth += 1
+    try:
+        yield
+    finally:
+        with _guard:
+            _open3d_depth -= 1
+            if _open3d_depth == 0:
+                o3d.utility.set_max_threads(_open3d_saved)
 
 
 def grid_subsample(points: np.ndarray, spacing_m: float) -> np.ndarray:
@@ -276,7 +334,10 @@ class Detector:
         if c.visibility:
             seen_from = (
                 np.asarray(viewpoint, dtype=np.float64) if viewpoint is not None
-                else single_viewpoint(cloud.points, cloud.normals, c.viewpoint_sample)
+                else single_viewpoint(
+                    cloud.points, cloud.normals, c.viewpoint_sample,
+                    refine=c.viewpoint_refine, refine_sample=c.viewpoint_refine_sample,
+                )
             )  # fmt: skip
         first = None
         if c.remove_plane and len(cloud) >= 3:
@@ -354,11 +415,19 @@ class Detector:
     def candidates(self, scene: PreparedScene, templates: list[PreparedTemplate]) -> list[Found]:
         """Each template's verified instances, in template order, before conflicts between
         templates are resolved (a scale-out share: ``resolve`` of the shares' concatenation in
-        the request's template order equals :meth:`detect`)."""
-        out: list[Found] = []
-        for template in templates:
-            out.extend(self.detect_template(scene, template))
-        return out
+        the request's template order equals :meth:`detect`).
+
+        With ``workers`` > 1 the templates' generators and near-symmetry checks run on that
+        many threads (their k-d tree queries and large array operations let go of the GIL);
+        the result is the same as on one thread: merged in template order, each generator
+        seeded as on one thread, shared caches made once (see :func:`_once`)."""
+        workers = min(self.config.workers, 2 * len(templates))
+        if workers <= 1:
+            out: list[Found] = []
+            for template in templates:
+                out.extend(self.detect_template(scene, template))
+            return out
+        return self._threaded_candidates(scene, templates, workers)
 
     @_blas
     def verify_pose(self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray) -> Found | None:
@@ -372,6 +441,74 @@ class Detector:
         found = self._hough_instances(scene, template) if c.hough_hypotheses else []
         if c.cluster_hypotheses and scene.labels is not None:
             found += self._cluster_instances(scene, template)
+        return self._with_alternatives(scene, template, found)
+
+    def _threaded_candidates(
+        self, scene: PreparedScene, templates: list[PreparedTemplate], workers: int
+    ) -> list[Found]:
+        """:meth:`candidates` on ``workers`` threads: every (template, generator) first, then
+        every template's near-symmetries (they need both generators' instances)."""
+        c = self.config
+        plan = self._colour_plan(scene, templates)
+        jobs = [(i, "hough") for i in range(len(templates)) if c.hough_hypotheses]
+        if c.cluster_hypotheses and scene.labels is not None:
+            jobs += [(i, "cluster") for i in range(len(templates))]
+        # Dearest first (about its working points, see template_cost), so that the last job
+        # to start is a short one and no thread idles long at the end of a stage.
+        def cost(i: int) -> int:
+            return -len(templates[i].points)
+
+        jobs.sort(key=lambda job: (cost(job[0]), job))
+        blas = self.config.blas_threads
+
+        def generate(i: int, kind: str) -> list[Found]:
+            # The caller holds the BLAS count; re-entered here so a worker never runs outside it.
+            with blas_threads(blas):
+                if kind == "hough":
+                    return self._hough_instances(scene, templates[i], from_colour=plan[i])
+                return self._cluster_instances(scene, templates[i])
+
+        def finish(i: int, found: list[Found]) -> list[Found]:
+            with blas_threads(blas):
+                return self._with_alternatives(scene, templates[i], found)
+
+        with ThreadPoolExecutor(workers, thread_name_prefix="detect") as pool:
+            futures = {job: pool.submit(generate, *job) for job in jobs}
+            # Each template's instances as on one thread: the Hough generator's, then the clusters'.
+            found = [
+                [f for kind in ("hough", "cluster") if (i, kind) in futures for f in futures[(i, kind)].result()]
+                for i in range(len(templates))
+            ]
+            done = {i: pool.submit(finish, i, found[i]) for i in sorted(range(len(templates)), key=lambda i: (cost(i), i))}
+            return [f for i in range(len(templates)) for f in done[i].result()]
+
+    def _colour_plan(self, scene: PreparedScene, templates: list[PreparedTemplate]) -> list[bool | None]:
+        """Per template, whether its shape-only scene descriptors come from colour SHOT.
+
+        One after another, a template without colours takes them from colour SHOT that an
+        earlier one (or an earlier detection) made at the same supports; on threads the order
+        in which they run is not known, so this fixes what the one-thread order would do. None:
+        decided when asked (its comparable descriptors are colour SHOT, or already made).
+        """
+        made: set[tuple[float, float]] = set()
+        decided: dict[tuple, bool] = {}
+        out: list[bool | None] = []
+        for template in templates:
+            colour = self._colour(scene, template)
+            key = (round(template.radius_m, 6), round(template.frame_radius_m, 6))
+            comparable = ("comparable", template.radius_m, template.frame_radius_m, colour)
+            if colour or comparable in scene.cache:
+                out.append(None)
+            else:  # the first template that needs these descriptors makes them for the later ones
+                out.append(decided.setdefault(comparable, key in made or key in scene.cache))
+            if colour:
+                made.add(key)
+        return out
+
+    def _with_alternatives(self, scene: PreparedScene, template: PreparedTemplate, found: list[Found]) -> list[Found]:
+        """One template's instances settled among themselves, each kept one replaced by the best
+        of its near-symmetric turns."""
+        c = self.config
         kept = self.resolve(found)[: c.max_instances]
         if template.alternatives is None or not len(template.alternatives):
             return kept
@@ -390,12 +527,15 @@ class Detector:
             out.append(best)
         return self.resolve(out)
 
-    def _hough_instances(self, scene: PreparedScene, template: PreparedTemplate) -> list[Found]:
-        """The paper's generator: SHOT correspondences, Hough votes, refined, verified."""
+    def _hough_instances(
+        self, scene: PreparedScene, template: PreparedTemplate, *, from_colour: bool | None = None
+    ) -> list[Found]:
+        """The paper's generator: SHOT correspondences, Hough votes, refined, verified
+        (``from_colour``: see :meth:`scene_descriptors`)."""
         c = self.config
         if len(template.descriptors) == 0:
             return []
-        scene_desc, template_desc = self._comparable(scene, template)
+        scene_desc, template_desc = self._comparable(scene, template, from_colour=from_colour)
         # Correspondences.
         s_idx, t_idx, _ = match_knn(
             scene_desc, template_desc, k=c.match_k, max_squared_distance=c.max_squared_distance, ratio=c.match_ratio
@@ -467,7 +607,8 @@ class Detector:
 
     def _clusters(self, scene: PreparedScene) -> list[tuple[int, np.ndarray, float]]:
         """(label, point indices, extent) of each scene cluster (computed once per scene)."""
-        if "clusters" not in scene.cache:
+
+        def make() -> list[tuple[int, np.ndarray, float]]:
             labels = scene.labels
             out = []
             if labels is not None and len(labels):
@@ -477,8 +618,9 @@ class Detector:
                     members = order[bounds[label] : bounds[label + 1]]
                     pts = scene.points[members]
                     out.append((label, members, float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0)))))
-            scene.cache["clusters"] = out
-        return scene.cache["clusters"]
+            return out
+
+        return _once(scene.cache, "clusters", make)
 
     def _cluster_instances(self, scene: PreparedScene, template: PreparedTemplate) -> list[Found]:
         """The second generator: per cluster, poses from principal axes and resting faces,
@@ -580,54 +722,65 @@ class Detector:
         )  # fmt: skip
 
     def scene_descriptors(
-        self, scene: PreparedScene, radius_m: float, frame_radius_m: float, *, colour: bool | None = None
+        self,
+        scene: PreparedScene,
+        radius_m: float,
+        frame_radius_m: float,
+        *,
+        colour: bool | None = None,
+        from_colour: bool | None = None,
     ) -> np.ndarray:
         """The scene keypoints' raw descriptors at these supports (computed once per scene).
 
         ``colour`` None: colour SHOT where the scene has colours (and colour is on); False: SHOT
         alone, taken from colour SHOT already made at these supports, else made without the
         colour histograms (what a template without colours is compared with: the colour half
-        is most of the work).
+        is most of the work). ``from_colour`` (with ``colour`` False) fixes which of the two
+        (None: colour SHOT if already made): detection on threads decides it for each template
+        as one thread would (see ``Detector._colour_plan``).
         """
         can = scene.colours is not None and self.config.colour
         colour = can if colour is None else (colour and can)
         key = (round(radius_m, 6), round(frame_radius_m, 6))
-        if colour or key in scene.cache:
-            if key not in scene.cache:
-                lab = rgb_to_lab(scene.colours)
-                scene.cache[key] = self._shot(
-                    scene.points, scene.normals, lab, scene.tree, scene.keypoints, radius_m, frame_radius_m
-                )[0]
-            out = scene.cache[key]
+        if colour or (key in scene.cache if from_colour is None else (from_colour and can)):
+            out = _once(scene.cache, key, lambda: self._shot(
+                scene.points, scene.normals, rgb_to_lab(scene.colours), scene.tree, scene.keypoints, radius_m,
+                frame_radius_m,
+            )[0])  # fmt: skip
             return out if colour or out.shape[1] == SHOT_LENGTH else shape_part(out)
-        shape_key = ("shape", *key)
-        if shape_key not in scene.cache:
-            scene.cache[shape_key] = self._shot(
-                scene.points, scene.normals, None, scene.tree, scene.keypoints, radius_m, frame_radius_m
-            )[0]
-        return scene.cache[shape_key]
+        return _once(scene.cache, ("shape", *key), lambda: self._shot(
+            scene.points, scene.normals, None, scene.tree, scene.keypoints, radius_m, frame_radius_m
+        )[0])  # fmt: skip
 
-    def _comparable(self, scene: PreparedScene, template: PreparedTemplate) -> tuple[np.ndarray, np.ndarray]:
+    def _colour(self, scene: PreparedScene, template: PreparedTemplate) -> bool:
+        """Whether template and scene are compared as colour SHOT (both have colour)."""
+        return (
+            template.descriptors.shape[1] == SHOT_COLOUR_LENGTH
+            and scene_width(scene, self.config) == SHOT_COLOUR_LENGTH
+        )
+
+    def _comparable(
+        self, scene: PreparedScene, template: PreparedTemplate, *, from_colour: bool | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Both as colour SHOT when both have colour, else both as SHOT (then x-invariant);
         the scene's kept per supports and width, the template's per template."""
-        colour = template.descriptors.shape[1] == SHOT_COLOUR_LENGTH and scene_width(scene, self.config) == SHOT_COLOUR_LENGTH
-        key = ("comparable", template.radius_m, template.frame_radius_m, colour)
-        s = scene.cache.get(key)
-        if s is None:
-            s = self.scene_descriptors(scene, template.radius_m, template.frame_radius_m, colour=colour)
-            if self.config.azimuth_invariant:
-                s = azimuth_invariant(s)
-            scene.cache[key] = s
-        t_key = ("comparable", colour, self.config.azimuth_invariant)
-        t = template.cache.get(t_key)
-        if t is None:
+        colour = self._colour(scene, template)
+        invariant = self.config.azimuth_invariant
+
+        def scene_side() -> np.ndarray:
+            s = self.scene_descriptors(
+                scene, template.radius_m, template.frame_radius_m, colour=colour, from_colour=from_colour
+            )
+            return azimuth_invariant(s) if invariant else s
+
+        def template_side() -> np.ndarray:
             t = template.descriptors
             if t.shape[1] > SHOT_LENGTH and not colour:
                 t = shape_part(t)
-            if self.config.azimuth_invariant:
-                t = azimuth_invariant(t)
-            template.cache[t_key] = t
-        return s, t
+            return azimuth_invariant(t) if invariant else t
+
+        s = _once(scene.cache, ("comparable", template.radius_m, template.frame_radius_m, colour), scene_side)
+        return s, _once(template.cache, ("comparable", colour, invariant), template_side)
 
     def _coarse_fitness(
         self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray, *, label: bool = False
@@ -713,29 +866,25 @@ class Detector:
     @staticmethod
     def _hull(template: PreparedTemplate) -> np.ndarray:
         """The template's convex hull vertices (found once)."""
-        hull = template.cache.get("hull")
-        if hull is None:
-            hull = template.cache["hull"] = hull_points(template.points)
-        return hull
+        return _once(template.cache, "hull", lambda: hull_points(template.points))
 
     def _facing_points(self, template: PreparedTemplate) -> tuple[np.ndarray, np.ndarray]:
         """The template's points and normals on a grid of 0.6 facing cells (found once):
         enough to fill the start poses' depth buffers, a fraction of the points to sort."""
-        out = template.cache.get("facing")
-        if out is None:
+
+        def make() -> tuple[np.ndarray, np.ndarray]:
             pick = grid_subsample(template.points, 0.6 * self.config.cluster_facing_cell_m)
-            out = template.cache["facing"] = (template.points[pick], template.normals[pick])
-        return out
+            return template.points[pick], template.normals[pick]
+
+        return _once(template.cache, "facing", make)
 
     @staticmethod
     def _fine_tree(template: PreparedTemplate) -> cKDTree:
         """A k-d tree of the template at the refinement voxel (built once)."""
-        tree = template.cache.get("fine_tree")
-        if tree is None:
-            tree = template.cache["fine_tree"] = (
-                cKDTree(template.fine.points) if template.fine is not None else template.tree
-            )
-        return tree
+        return _once(
+            template.cache, "fine_tree",
+            lambda: cKDTree(template.fine.points) if template.fine is not None else template.tree,
+        )  # fmt: skip
 
     def _refine(self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray) -> np.ndarray:
         """LM-ICP (fusion's, geometric) of the scene points inside the instance's enlarged box
@@ -745,10 +894,14 @@ class Detector:
         crop = scene.raw.points[self._crop(scene, template, pose, scene.raw)]
         if len(crop) < 20:
             return pose
-        pyramid = template.cache.get("pyramid")
-        if pyramid is None:
+
+        def make() -> list:
             fine = template.fine if template.fine is not None else Cloud(template.points, None, template.normals)
-            pyramid = template.cache["pyramid"] = self._icp.pyramid(fine)
+            # Every level built now (register builds them all anyway): its levels are filled
+            # lazily, which two threads must not do at once.
+            return list(self._icp.pyramid(fine))
+
+        pyramid = _once(template.cache, "pyramid", make)
         result = self._icp.register(Cloud(crop), pyramid, initial=np.linalg.inv(pose))
         return np.linalg.inv(result.target_from_source)
 
@@ -760,34 +913,38 @@ class Detector:
         import open3d as o3d
 
         c = self.config
-        if "raw_labels" not in scene.cache:
+
+        def raw_labels() -> tuple[np.ndarray, np.ndarray]:
             _, nearest = scene.tree.query(
                 scene.raw.points, distance_upper_bound=c.voxel_m, workers=query_workers(len(scene.raw.points))
             )
             labels = np.r_[scene.labels, -1][nearest]  # far from every working point: none
             order = np.argsort(labels, kind="stable")
-            bounds = np.searchsorted(labels[order], np.arange(-1, labels.max() + 2))
-            scene.cache["raw_labels"] = (order, bounds)
-        order, bounds = scene.cache["raw_labels"]
+            return order, np.searchsorted(labels[order], np.arange(-1, labels.max() + 2))
+
+        order, bounds = _once(scene.cache, "raw_labels", raw_labels)
         members = order[bounds[label + 1] : bounds[label + 2]]
         if len(members) < 20:
             return pose
         if len(members) > c.cluster_refine_points:
             members = np.random.default_rng(label).choice(members, c.cluster_refine_points, replace=False)
-        key = ("o3d_template", template.name, id(template))
-        if key not in scene.cache:
+
+        def o3d_target() -> Any:
             target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(template.points))
             target.normals = o3d.utility.Vector3dVector(template.normals)
-            scene.cache[key] = target
+            return target
+
+        target = _once(scene.cache, ("o3d_template", template.name, id(template)), o3d_target)
         source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.raw.points[members]))
         reg = o3d.pipelines.registration
         model_from_scene = np.linalg.inv(pose)
-        for distance in c.cluster_refine_distances_m:
-            result = reg.registration_icp(
-                source, scene.cache[key], distance, model_from_scene, reg.TransformationEstimationPointToPlane(),
-                reg.ICPConvergenceCriteria(max_iteration=c.cluster_refine_iterations),
-            )  # fmt: skip
-            model_from_scene = np.asarray(result.transformation)
+        with _open3d_threads(c.open3d_threads):
+            for distance in c.cluster_refine_distances_m:
+                result = reg.registration_icp(
+                    source, target, distance, model_from_scene, reg.TransformationEstimationPointToPlane(),
+                    reg.ICPConvergenceCriteria(max_iteration=c.cluster_refine_iterations),
+                )  # fmt: skip
+                model_from_scene = np.asarray(result.transformation)
         return np.linalg.inv(model_from_scene)
 
     def _verify(self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray) -> Found | None:
@@ -919,42 +1076,23 @@ def scene_width(scene: PreparedScene, config: DetectionConfig) -> int:
     return 1344 if (scene.colours is not None and config.colour) else 352
 
 
-def single_viewpoint(points: np.ndarray, normals: np.ndarray | None, sample: int) -> np.ndarray | None:
+def single_viewpoint(
+    points: np.ndarray,
+    normals: np.ndarray | None,
+    sample: int,
+    *,
+    refine: bool = DetectionConfig.model_fields["viewpoint_refine"].default,
+    refine_sample: int = DetectionConfig.model_fields["viewpoint_refine_sample"].default,
+) -> np.ndarray | None:
     """The sensor position of a single view, from its normals (signed towards the sensor), or
     None (no normals, or a fused scan: no one point sees every normal's front).
 
-    Every point of a single view faces the sensor, ``n . (c - p) > 0``; the points on the
-    objects' outlines (their rays graze the surface) pin ``c`` down as the point of that
-    feasible region closest to the scene along the normals' mean: a linear programme.
+    See :mod:`.viewpoint`: the origin of a camera-frame cloud; else the linear programme's
+    tip of the region in front of every normal, refined where it does not see one depth layer.
     """
-    if normals is None or len(points) < 50:
-        return None
-    from scipy.optimize import linprog
+    from .viewpoint import single_viewpoint as estimate
 
-    if sample and len(points) > sample:
-        pick = np.random.default_rng(0).choice(len(points), sample, replace=False)
-        points, normals = points[pick], normals[pick]
-    length = np.linalg.norm(normals, axis=1)
-    ok = length > 1e-6
-    points, normals = points[ok], normals[ok] / length[ok, None]
-    if len(points) < 50:
-        return None
-    mean = normals.mean(axis=0)
-    if np.linalg.norm(mean) < 0.2:
-        return None  # seen from all around
-    mean /= np.linalg.norm(mean)
-    centre = points.mean(axis=0)
-    local = points - centre
-    result = linprog(
-        mean, A_ub=-normals, b_ub=-np.einsum("ij,ij->i", normals, local),
-        bounds=[(-5.0, 5.0)] * 3, method="highs",
-    )  # fmt: skip
-    if result.status != 0 or result.x is None:
-        return None
-    viewpoint = np.asarray(result.x)
-    if np.linalg.norm(viewpoint) > 4.9 or viewpoint @ mean <= 0:
-        return None  # unbounded along a direction: not one sensor
-    return viewpoint + centre
+    return estimate(points, normals, sample, refine=refine, refine_sample=refine_sample)
 
 
 def view_evidence(

@@ -1,0 +1,74 @@
+"""The sensor position of a single view, estimated from the scene alone (viewpoint.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from telepick.detector.surface import downsample
+from telepick.detector.viewpoint import lp_viewpoint, single_viewpoint
+
+
+def _ray_cast_view(eye: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A table with boxes on it seen by a pinhole sensor at ``eye``, points in the world frame,
+    exact face normals towards the sensor (flat faces: the LP alone lands near the objects)."""
+    o3d = pytest.importorskip("open3d")
+    scene = o3d.t.geometry.RaycastingScene()
+    table = o3d.geometry.TriangleMesh.create_box(0.6, 0.6, 0.01)
+    table.translate([-0.3, -0.3, -0.01])
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(table))
+    for x, y, size, yaw in [(-0.1, -0.08, 0.06, 0.3), (0.09, 0.05, 0.05, -0.7), (0.0, 0.12, 0.07, 1.1), (0.12, -0.1, 0.04, 0.0)]:
+        box = o3d.geometry.TriangleMesh.create_box(size, size * 0.8, size * 0.9)
+        box.translate([-size / 2, -size * 0.4, 0.0])
+        box.rotate(o3d.geometry.get_rotation_matrix_from_xyz([0.0, 0.0, yaw]), center=[0.0, 0.0, 0.0])
+        box.translate([x, y, 0.0])
+        scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(box))
+    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
+        fov_deg=58, center=[0, 0, 0], eye=eye.tolist(), up=[0, 0, 1], width_px=320, height_px=240
+    )
+    hit = scene.cast_rays(rays)
+    t = hit["t_hit"].numpy().reshape(-1)
+    ok = np.isfinite(t)
+    r = rays.numpy().reshape(-1, 6)[ok]
+    d = t[ok] + rng.normal(0, 0.001, np.count_nonzero(ok))
+    points = r[:, :3] + r[:, 3:] * d[:, None]
+    normals = hit["primitive_normals"].numpy().reshape(-1, 3)[ok]
+    normals *= np.where(np.einsum("ij,ij->i", eye - points, normals) < 0, -1.0, 1.0)[:, None]
+    cloud = downsample(points, 0.004, normals=normals)
+    return cloud.points, cloud.normals
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1, 1))))
+
+
+def test_camera_frame_cloud_is_seen_from_the_origin() -> None:
+    rng = np.random.default_rng(3)
+    # A tilted plane and a box's two faces at 0.5-0.9 m depth, normals towards the origin.
+    u, v = rng.uniform(-0.2, 0.2, (2, 3000))
+    plane = np.c_[u, v, 0.7 + 0.4 * v]
+    normal = np.array([0.0, 0.4, -1.0]) / np.linalg.norm([0.0, 0.4, -1.0])
+    face = np.c_[rng.uniform(-0.05, 0.05, 500), rng.uniform(-0.05, 0.05, 500), np.full(500, 0.55)]
+    points = np.r_[plane, face]
+    normals = np.r_[np.tile(normal, (3000, 1)), np.tile([0.0, 0.0, -1.0], (500, 1))]
+    normals += rng.normal(0, 0.02, normals.shape)  # slightly noisy estimates
+    assert np.allclose(single_viewpoint(points, normals, 4000), 0.0)
+    # The same cloud moved into a world frame (origin amid the points) is no camera frame.
+    moved = points - points.mean(axis=0)
+    estimate = single_viewpoint(moved, normals, 4000)
+    assert estimate is None or np.linalg.norm(estimate) > 0.05
+
+
+def test_world_frame_view_is_refined_towards_the_sensor() -> None:
+    rng = np.random.default_rng(0)
+    az, el = 2.5, np.radians(50)
+    eye = 0.75 * np.array([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
+    points, normals = _ray_cast_view(eye, rng)
+    centre = points.mean(axis=0)
+    tip = lp_viewpoint(points, normals / np.linalg.norm(normals, axis=1)[:, None])
+    estimate = single_viewpoint(points, normals, 4000)
+    assert tip is not None and estimate is not None
+    # The tip alone sits near the objects; the refined one near the sensor's direction and range.
+    assert _angle_deg(estimate - centre, eye - centre) < 12.0
+    assert np.linalg.norm(estimate - eye) < 0.3
+    assert np.linalg.norm(estimate - eye) < np.linalg.norm(tip - eye) - 0.1

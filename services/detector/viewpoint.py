@@ -1,0 +1,227 @@
+"""Where the sensor of a single-view scene stood, from the scene alone.
+
+Three cues, cheapest first:
+
+1. A cloud in its sensor's frame (depth back-projected, BOP-style) has the sensor at the origin:
+   the origin sees the front of (nearly) every normal and lies outside the points' bounds.
+2. Every point faces the sensor, ``n . (c - p) > 0``: a linear programme gives the feasible
+   point closest to the scene (exact where estimated normals graze the outlines, and None
+   for a fused scan, which no one point sees the front of).
+3. On flat faces with exact normals that region is a wide cone and its tip lands just above
+   the objects; the sensor, though, saw one depth layer: from the true position no point lies
+   behind another's surface, and from a wrong one the table near each object shows through
+   it (or the shadows behind the objects open up as holes). A search over positions in the
+   cone for the fewest such conflicts refines the tip.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .config import DetectionConfig
+
+__all__ = ["camera_frame_viewpoint", "lp_viewpoint", "single_viewpoint", "view_conflicts"]
+
+_DEFAULTS = DetectionConfig.model_fields
+# Conflicts (per point) below which the start sees one depth layer and is kept unsearched: the
+# bench's estimated-normal views score 2-3 % there, flat exact-normal views 40 % and more.
+_ONE_LAYER = 0.05
+
+
+def _unit_normals(points: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    length = np.linalg.norm(normals, axis=1)
+    ok = length > 1e-6
+    return points[ok], normals[ok] / length[ok, None]
+
+
+def camera_frame_viewpoint(points: np.ndarray, normals: np.ndarray, *, min_facing: float = 0.98) -> bool:
+    """Whether the origin is the sensor: outside the points' bounds, in front of their normals."""
+    low, high = points.min(axis=0), points.max(axis=0)
+    if np.all((low < 0) & (high > 0)):
+        return False  # amid the points: a world frame with its origin in the scene
+    towards = -points / np.maximum(np.linalg.norm(points, axis=1), 1e-9)[:, None]
+    # A little slack: averaged normals at outlines and noisy ones may lean slightly away.
+    return float(np.mean(np.einsum("ij,ij->i", normals, towards) > -0.05)) >= min_facing
+
+
+def lp_viewpoint(points: np.ndarray, normals: np.ndarray) -> np.ndarray | None:
+    """The point facing every normal's front closest to the scene along their mean, or None."""
+    from scipy.optimize import linprog
+
+    mean = normals.mean(axis=0)
+    if np.linalg.norm(mean) < 0.2:
+        return None  # seen from all around
+    mean /= np.linalg.norm(mean)
+    centre = points.mean(axis=0)
+    local = points - centre
+    result = linprog(
+        mean, A_ub=-normals, b_ub=-np.einsum("ij,ij->i", normals, local),
+        bounds=[(-5.0, 5.0)] * 3, method="highs",
+    )  # fmt: skip
+    if result.status != 0 or result.x is None:
+        return None
+    viewpoint = np.asarray(result.x)
+    if np.linalg.norm(viewpoint) > 4.9 or viewpoint @ mean <= 0:
+        return None  # unbounded along a direction: not one sensor
+    return viewpoint + centre
+
+
+def _basis(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    other = np.array([0.0, 0.0, 1.0]) if abs(axis[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    e1 = np.cross(axis, other)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(axis, e1)
+
+
+def _bins(x: np.ndarray, y: np.ndarray, size: float) -> tuple[np.ndarray, int, int]:
+    ix = np.floor((x - x.min()) / size).astype(np.int64)
+    iy = np.floor((y - y.min()) / size).astype(np.int64)
+    height = int(iy.max()) + 1
+    return ix * height + iy, int(ix.max()) + 1, height
+
+
+def view_conflicts(
+    points: np.ndarray, normals: np.ndarray, centre: np.ndarray, viewpoint: np.ndarray, spacing_m: float
+) -> float:
+    """How far the points are from one depth layer seen from ``viewpoint`` (0: a perfect view).
+
+    Counted: points behind the tangent plane of the nearest point in their small image bin by
+    more than ``spacing_m`` (hidden from there, yet seen), holes inside the image in bins of
+    twice the spacing (weighted as the points they would hold), points facing away.
+    """
+    offsets = points - viewpoint
+    ranges = np.linalg.norm(offsets, axis=1)
+    rays = offsets / np.maximum(ranges, 1e-12)[:, None]
+    axis = centre - viewpoint
+    axis /= np.linalg.norm(axis)
+    along = rays @ axis
+    ahead = along > 0.2  # within ~78 degrees of the view axis
+    if np.count_nonzero(ahead) < 10:
+        return float(len(points)) * 10
+    away = np.count_nonzero(np.einsum("ij,ij->i", normals, rays) > 0.05)
+    e1, e2 = _basis(axis)
+    rays, ranges, pts, nrm, along_ = rays[ahead], ranges[ahead], points[ahead], normals[ahead], along[ahead]
+    x, y = (rays @ e1) / along_, (rays @ e2) / along_  # the image plane at unit depth
+    depth = float(np.median(ranges * along_))
+    cell, width, height = _bins(x, y, 0.75 * spacing_m / depth)
+    if width * height > 8_000_000:
+        return float(len(points)) * 10
+    order = np.lexsort((ranges, cell))
+    first = np.r_[True, cell[order][1:] != cell[order][:-1]]
+    front = np.empty(width * height, np.int64)
+    front[cell[order][first]] = order[first]
+    f = front[cell]
+    # Depth of the front point's tangent plane along each ray (steep planes: clamped).
+    slope = np.einsum("ij,ij->i", nrm[f], rays)
+    plane = np.einsum("ij,ij->i", nrm[f], pts[f] - viewpoint) / np.minimum(slope, -0.2)
+    plane = np.where(slope < -0.2, plane, ranges[f])
+    hidden = np.count_nonzero(ranges > np.maximum(plane, ranges[f]) + 2.5 * spacing_m)
+    cell2, width2, height2 = _bins(x, y, 2.0 * spacing_m / depth)
+    occupied = np.zeros(width2 * height2, dtype=bool)
+    occupied[cell2] = True
+    occupied = occupied.reshape(width2, height2)
+    inside = np.maximum.accumulate(occupied, 0) & np.maximum.accumulate(occupied[::-1], 0)[::-1]
+    inside &= np.maximum.accumulate(occupied, 1) & np.maximum.accumulate(occupied[:, ::-1], 1)[:, ::-1]
+    holes = np.count_nonzero(inside & ~occupied) * len(ranges) / max(np.count_nonzero(occupied), 1)
+    return float(hidden + holes + away + 10 * (len(points) - len(ranges)))
+
+
+def _directions(count: int) -> np.ndarray:
+    """Nearly uniform unit vectors (a Fibonacci sphere)."""
+    i = np.arange(count) + 0.5
+    z = 1 - 2 * i / count
+    phi = np.pi * (1 + 5**0.5) * i
+    s = np.sqrt(1 - z**2)
+    return np.c_[s * np.cos(phi), s * np.sin(phi), z]
+
+
+def refine_viewpoint(points: np.ndarray, normals: np.ndarray, start: np.ndarray, *, directions: int = 300) -> np.ndarray:
+    """The position seeing the points as one depth layer (fewest :func:`view_conflicts`).
+
+    Direction first, from afar (there occlusion still fixes the direction, and a far view is
+    nearly orthographic, so range matters little): a coarse search over the normals' cone near
+    ``start``, then a compass search. Range last: moving in, the conflicts rise steeply once
+    past the sensor, while moving out they only level off, so the nearest range whose
+    conflicts are near the least is taken.
+    """
+    from scipy.spatial import cKDTree
+
+    centre = points.mean(axis=0)
+    d, _ = cKDTree(points).query(points[: min(len(points), 500)], k=2)
+    spacing = 2 * float(np.median(d[:, 1]))  # about the mean spacing (random neighbours lie closer)
+    near = max(float(np.linalg.norm(start - centre)), 1e-3)
+    radius = float(np.linalg.norm(points - centre, axis=1).max())
+    far = max(3.0 * radius, 2 * near)
+    toward = (start - centre) / near
+
+    def cost(u: np.ndarray, r: float) -> float:
+        return view_conflicts(points, normals, centre, centre + r * u, spacing)
+
+    at_start = cost(toward, near)
+    if at_start <= _ONE_LAYER * len(points):
+        # The tip already sees about one layer (estimated normals graze at the outlines and
+        # pin it down): spare the search.
+        return start
+    dirs = _directions(directions)
+    dirs = dirs[dirs @ toward > np.cos(np.radians(60))]
+    few = np.random.default_rng(0).choice(len(points), min(len(points), 800), replace=False)
+    to = dirs[:, None, :] * far + centre - points[few][None]
+    facing = np.einsum("gij,ij->gi", to, normals[few]) > -0.05 * np.linalg.norm(to, axis=2)
+    dirs = np.r_[toward[None], dirs[facing.mean(axis=1) > 0.97]]
+
+    def unit(az: float, el: float) -> np.ndarray:
+        return np.array([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
+
+    values = np.array([cost(u, far) for u in dirs])
+    u = dirs[int(np.argmin(values))]
+    best = float(values.min())
+    p = np.array([np.arctan2(u[1], u[0]), np.arcsin(np.clip(u[2], -1, 1))])
+    step = np.radians(4.0)
+    while step > np.radians(0.5):
+        for q in (p + [step, 0], p - [step, 0], p + [0, step], p - [0, step]):
+            value = cost(unit(*q), far)
+            if value < best:
+                p, best = q, value
+                break
+        else:
+            step /= 2
+    u = unit(*p)
+    if at_start <= 4 * best + 0.02 * len(points):
+        # About as good as the best direction; off by far, the table shows through the objects
+        # in thousands of points.
+        return start
+    ranges = np.geomspace(near, far, 12)
+    values = np.array([cost(u, r) for r in ranges])
+    ok = values <= 1.5 * values.min() + 0.002 * len(points)
+    return centre + ranges[int(np.argmax(ok))] * u
+
+
+def single_viewpoint(
+    points: np.ndarray,
+    normals: np.ndarray | None,
+    sample: int,
+    *,
+    refine: bool = _DEFAULTS["viewpoint_refine"].default,
+    refine_sample: int = _DEFAULTS["viewpoint_refine_sample"].default,
+) -> np.ndarray | None:
+    """The sensor position of a single view, from its normals (signed towards the sensor), or
+    None (no normals, or a fused scan: no one point sees every normal's front)."""
+    if normals is None or len(points) < 50:
+        return None
+    points, normals = _unit_normals(np.asarray(points, np.float64), np.asarray(normals, np.float64))
+    if len(points) < 50:
+        return None
+    rng = np.random.default_rng(0)
+    if camera_frame_viewpoint(points, normals):
+        return np.zeros(3)
+    picked = points, normals
+    if sample and len(points) > sample:
+        pick = rng.choice(len(points), sample, replace=False)
+        picked = points[pick], normals[pick]
+    start = lp_viewpoint(*picked)
+    if start is None or not refine:
+        return start
+    if refine_sample and len(points) > refine_sample:
+        pick = np.random.default_rng(1).choice(len(points), refine_sample, replace=False)
+        points, normals = points[pick], normals[pick]
+    return refine_viewpoint(points, normals, start)
