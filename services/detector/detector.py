@@ -30,9 +30,8 @@ from __future__ import annotations
 
 import functools
 import threading
-from collections.abc import Callable, Hashable, Iterator
+from collections.abc import Callable, Hashable
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
@@ -66,7 +65,8 @@ from .grouping import (
 )
 from .keypoints import harris3d
 from .surface import downsample, surface_normals
-from .threads import blas_threads
+from .threads import blas_threads, open3d_threads
+from .viewpoint import single_viewpoint
 
 __all__ = ["Detector", "Found", "PreparedScene", "PreparedTemplate", "grid_subsample"]
 
@@ -97,38 +97,6 @@ def _once(cache: dict, key: Hashable, make: Callable[[], _T]) -> _T:
         if key not in cache:
             cache[key] = make()
         return cache[key]
-
-
-_open3d_depth = 0
-_open3d_saved = 0
-
-
-@contextmanager
-def _open3d_threads(count: int) -> Iterator[None]:
-    """Run the block with Open3D's thread count at ``count`` (0: as it is); re-entrant from any
-    thread, the last block out restores what the first found (the count is process-wide).
-
-    Its ICP sums its normal equations over its threads in whichever order they finish: poses
-    differed in the last bits from run to run, and the detector's own threads use the cores.
-    """
-    global _open3d_depth, _open3d_saved
-    if count <= 0:
-        yield
-        return
-    import open3d as o3d
-
-    with _guard:
-        if _open3d_depth == 0:
-            _open3d_saved = int(o3d.utility.get_max_threads())
-            o3d.utility.set_max_threads(count)
-        _open3d_depth += 1
-    try:
-        yield
-    finally:
-        with _guard:
-            _open3d_depth -= 1
-            if _open3d_depth == 0:
-                o3d.utility.set_max_threads(_open3d_saved)
 
 
 def grid_subsample(points: np.ndarray, spacing_m: float) -> np.ndarray:
@@ -938,7 +906,7 @@ class Detector:
         source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.raw.points[members]))
         reg = o3d.pipelines.registration
         model_from_scene = np.linalg.inv(pose)
-        with _open3d_threads(c.open3d_threads):
+        with open3d_threads(c.open3d_threads):
             for distance in c.cluster_refine_distances_m:
                 result = reg.registration_icp(
                     source, target, distance, model_from_scene, reg.TransformationEstimationPointToPlane(),
@@ -1074,25 +1042,6 @@ def _distinct(poses: np.ndarray, count: int, apart_m: float) -> list[np.ndarray]
 def scene_width(scene: PreparedScene, config: DetectionConfig) -> int:
     """Length of the scene's raw descriptors: 1344 with colours (and colour on), else 352."""
     return 1344 if (scene.colours is not None and config.colour) else 352
-
-
-def single_viewpoint(
-    points: np.ndarray,
-    normals: np.ndarray | None,
-    sample: int,
-    *,
-    refine: bool = DetectionConfig.model_fields["viewpoint_refine"].default,
-    refine_sample: int = DetectionConfig.model_fields["viewpoint_refine_sample"].default,
-) -> np.ndarray | None:
-    """The sensor position of a single view, from its normals (signed towards the sensor), or
-    None (no normals, or a fused scan: no one point sees every normal's front).
-
-    See :mod:`.viewpoint`: the origin of a camera-frame cloud; else the linear programme's
-    tip of the region in front of every normal, refined where it does not see one depth layer.
-    """
-    from .viewpoint import single_viewpoint as estimate
-
-    return estimate(points, normals, sample, refine=refine, refine_sample=refine_sample)
 
 
 def view_evidence(

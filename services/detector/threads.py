@@ -1,21 +1,24 @@
-"""BLAS thread count during detection (OpenBLAS, through its own C entry points).
+"""BLAS and Open3D thread counts during detection (OpenBLAS through its own C entry points).
 
 The pipeline's matrix products are small (a few hundred points x 3, hypotheses x 15,
 6 x 6 normal equations) and many: OpenBLAS's threads cost more in hand-offs than they save,
 many times over on a loaded machine (measured on the twin's scenes: the consensus step's
 products ran ~10x faster on one thread). Scale-out runs one detector per core anyway. So
 detection runs with ``DetectionConfig.blas_threads`` threads and restores the count after.
-Where no OpenBLAS is loaded (another BLAS, an unusual build) this does nothing.
+Where no OpenBLAS is loaded (another BLAS, an unusual build) this does nothing. Open3D's count
+is held the same way (:func:`open3d_threads`).
 """
 
 from __future__ import annotations
 
 import ctypes
 import threading
-from collections.abc import Iterator
-from contextlib import contextmanager
+from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager, contextmanager
+from dataclasses import dataclass, field
+from typing import Any
 
-__all__ = ["blas_threads"]
+__all__ = ["blas_threads", "open3d_threads"]
 
 # (set, get) entry points of the OpenBLAS builds numpy and scipy ship (64-bit and 32-bit
 # integer interfaces), then a plain OpenBLAS.
@@ -27,9 +30,6 @@ _NAMES = [
 ]
 _lock = threading.Lock()
 _handles: dict[str, tuple[object, object] | None] = {}  # by library path
-_depth = 0
-_saved: list[int] = []
-_libs: list[tuple[object, object]] = []
 
 
 def _libraries() -> list[tuple[object, object]]:
@@ -56,27 +56,57 @@ def _libraries() -> list[tuple[object, object]]:
     return [_handles[p] for p in sorted(paths) if _handles.get(p) is not None]
 
 
+@dataclass
+class _Held:
+    """A process-wide setting held by nested blocks on any thread: set by the first block in,
+    restored by the last one out."""
+
+    depth: int = 0
+    restore: list[tuple[Any, int]] = field(default_factory=list)
+
+
+_blas = _Held()
+_open3d = _Held()
+
+
 @contextmanager
-def blas_threads(count: int) -> Iterator[None]:
-    """Run the block with ``count`` BLAS threads (0: leave them as they are). Re-entrant;
-    the outermost block restores the counts it found."""
-    global _depth, _saved
+def _holding(held: _Held, count: int, controls: Callable[[], list[tuple[Any, Any]]]) -> Iterator[None]:
+    """Run the block with every ``(set, get)`` of ``controls()`` at ``count`` (0: as they are)."""
     if count <= 0:
         yield
         return
-    global _libs
     with _lock:
-        if _depth == 0:
-            _libs = _libraries()
-            _saved = [int(get()) for _, get in _libs]
-            for set_, _ in _libs:
+        if held.depth == 0:
+            held.restore = [(set_, int(get())) for set_, get in controls()]
+            for set_, _ in held.restore:
                 set_(count)
-        _depth += 1
+        held.depth += 1
     try:
         yield
     finally:
         with _lock:
-            _depth -= 1
-            if _depth == 0:
-                for (set_, _), n in zip(_libs, _saved, strict=True):
+            held.depth -= 1
+            if held.depth == 0:
+                for set_, n in held.restore:
                     set_(n)
+
+
+def blas_threads(count: int) -> AbstractContextManager[None]:
+    """Run the block with ``count`` BLAS threads (0: leave them as they are). Re-entrant from
+    any thread; the outermost block restores the counts it found."""
+    return _holding(_blas, count, _libraries)
+
+
+def open3d_threads(count: int) -> AbstractContextManager[None]:
+    """Run the block with Open3D's thread count at ``count`` (0: as it is), as :func:`blas_threads`.
+
+    Its ICP sums its normal equations over its threads in whichever order they finish: poses
+    differed in the last bits from run to run, and the detector's own threads use the cores.
+    """
+
+    def controls() -> list[tuple[Any, Any]]:
+        import open3d as o3d
+
+        return [(o3d.utility.set_max_threads, o3d.utility.get_max_threads)]
+
+    return _holding(_open3d, count, controls)
