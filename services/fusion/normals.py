@@ -112,27 +112,30 @@ def estimate_normals(
     of the ``i``-th point asked about, which is ``points[i]`` unless ``centres`` gives the asked
     points (a subset of the cloud). Normals point towards ``viewpoint`` when given.
     """
+    normals = smallest_eigenvectors(_sym(_covariance_sums(points, index)))
+    if viewpoint is not None:
+        _orient(normals, viewpoint - (points if centres is None else centres))
+    return normals
+
+
+def _covariance_sums(points: np.ndarray, index: np.ndarray) -> tuple[np.ndarray, ...]:
+    """(xx, yy, zz, xy, xz, yz) sums of each neighbourhood ``index`` about its own mean."""
     x, y, z = (points[:, axis][index] for axis in range(3))  # (N, k) each
     x = x - x.mean(axis=1, keepdims=True)
     y = y - y.mean(axis=1, keepdims=True)
     z = z - z.mean(axis=1, keepdims=True)
-    sums = tuple(np.einsum("ij,ij->i", a, b) for a, b in ((x, x), (y, y), (z, z), (x, y), (x, z), (y, z)))
-    normals = smallest_eigenvectors(_sym(sums))
-    if viewpoint is not None:
-        towards = viewpoint - (points if centres is None else centres)
-        flip = np.einsum("ij,ij->i", normals, towards) < 0
-        normals[flip] *= -1.0
-    return normals
+    return tuple(np.einsum("ij,ij->i", a, b) for a, b in ((x, x), (y, y), (z, z), (x, y), (x, z), (y, z)))
+
+
+def _orient(normals: np.ndarray, towards: np.ndarray) -> None:
+    """Flip, in place, the normals that point away from ``towards`` (per-point directions)."""
+    normals[np.einsum("ij,ij->i", normals, towards) < 0] *= -1.0
 
 
 def normals_and_variation(points: np.ndarray, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Unoriented normals (N, 3) of the neighbourhoods ``index`` and their surface variation
     (smallest covariance eigenvalue over the trace: 0 on a plane, 1/3 at most)."""
-    x, y, z = (points[:, axis][index] for axis in range(3))  # (N, k) each
-    x = x - x.mean(axis=1, keepdims=True)
-    y = y - y.mean(axis=1, keepdims=True)
-    z = z - z.mean(axis=1, keepdims=True)
-    sums = tuple(np.einsum("ij,ij->i", a, b) for a, b in ((x, x), (y, y), (z, z), (x, y), (x, z), (y, z)))
+    sums = _covariance_sums(points, index)
     normals, smallest = smallest_eigenvectors(_sym(sums), with_values=True)
     return normals, smallest / np.maximum(sums[0] + sums[1] + sums[2], 1e-300)
 
@@ -155,6 +158,5 @@ def adaptive_normals(
     """
     normals = np.where((wide[1] <= narrow[1])[:, None], wide[0], narrow[0])
     if viewpoint is not None:
-        flip = np.einsum("ij,ij->i", normals, viewpoint - points) < 0
-        normals[flip] *= -1.0
+        _orient(normals, viewpoint - points)
     return normals

@@ -195,20 +195,17 @@ def colour_gradients(
     index: np.ndarray,
     *,
     rows: np.ndarray | None = None,
-    rows_index: bool = False,
 ) -> np.ndarray:
     """Per-point gradient ``d`` of ``values`` on each point's tangent plane, from its neighbours.
 
     Least squares over the neighbours ``j`` of ``q``: ``values_j - values_q ~ d . P(q_j - q)``,
     ``P`` the projection on the tangent plane, with ``d . n = 0`` enforced by a weighted row
     (as Park et al. do), solved in closed form per point. ``rows`` limits it to those points
-    (their gradients, in that order); ``index`` then lists the neighbours of every point, or of
-    those rows alone with ``rows_index``.
+    (their gradients, in that order); ``index`` then lists the neighbours of those rows alone.
     """
     centres, own = points, values
     if rows is not None:
         centres, normals, own = points[rows], normals[rows], values[rows]
-        index = index if rows_index else index[rows]
     nx, ny, nz = normals[:, 0:1], normals[:, 1:2], normals[:, 2:3]
     ox, oy, oz = (points[:, axis][index] - centres[:, axis : axis + 1] for axis in range(3))
     along = ox * nx + oy * ny + oz * nz
@@ -294,7 +291,7 @@ def prepare_target(
             near = index[sample] if index is not None else neighbours(
                 tree, points[sample], k=knn, radius_m=radius, self_index=sample
             )
-            texture = _texture(colour_gradients(points, normals, values, near, rows=sample, rows_index=True), voxel_m)
+            texture = _texture(colour_gradients(points, normals, values, near, rows=sample), voxel_m)
         if sample is None or texture >= texture_threshold:
             if index is None:
                 index = neighbours(tree, points, k=knn, radius_m=radius)
@@ -483,10 +480,9 @@ class ColouredICP:
         return levels[::-1]
 
     def max_distance(self, voxel_m: float, *, geometric: bool = True) -> float:
-        """The correspondence distance of the scale with voxel ``voxel_m`` (that scale's own
-        factor where it has one, which only the geometry-only path uses)."""
-        factor = next((s.correspondence_factor for s in self.scales if s.voxel_m == voxel_m), None)
-        return ((factor if geometric else None) or self.correspondence_factor) * voxel_m
+        """The correspondence distance of the scale with voxel ``voxel_m``."""
+        scale = next((s for s in self.scales if s.voxel_m == voxel_m), None)
+        return self._pair_factor(scale, geometric=geometric) * voxel_m
 
     def fitness(self, points: np.ndarray, target: Target, pose: np.ndarray) -> float:
         """Share of ``points`` moved by ``pose`` with a target point within the scale's distance."""
@@ -563,6 +559,13 @@ class ColouredICP:
         return result
 
     # Private interface ----------------------------------------------------------------------
+    def _pair_factor(self, scale: Scale | None, *, geometric: bool) -> float:
+        """x voxel = the scale's pair distance: its own factor where it has one, which only the
+        geometry-only path uses (with colour, the colour term's tangent-plane model wants the
+        wider pairs: kitchen 30 -> 36, 10.4 mm at one voxel, 8.9 mm at 1.5)."""
+        own = scale.correspondence_factor if scale is not None and geometric else None
+        return own or self.correspondence_factor
+
     def _prepare(
         self, cloud: Cloud, voxel_m: float, *, with_gradients: bool = True, normal_radius_factor: float | None = None
     ) -> Target:
@@ -600,10 +603,7 @@ class ColouredICP:
         for k, level in enumerate(levels):
             src, src_values = sources[level]
             cap = schedule[level].max_iterations if max_iterations is None else max_iterations[k]
-            # A scale's own (tighter) pair distance on geometry alone: with colour, the colour
-            # term's tangent-plane model wants the wider pairs (kitchen 30 -> 36: 10.4 mm at one
-            # voxel, 8.9 mm at 1.5).
-            factor = (None if use_colour else schedule[level].correspondence_factor) or self.correspondence_factor
+            factor = self._pair_factor(schedule[level], geometric=not use_colour)
             pose, used, condition, converged = self._lm(
                 src, src_values, targets[level], pose, sigma=sigma, max_iterations=cap, prior=prior,
                 degeneracy_ratio=self.degeneracy_ratio if hold_free else 0.0, factor=factor,
@@ -616,7 +616,7 @@ class ColouredICP:
             # put it; the translation barely moves from there, a slide has no room to start.
             level = levels[-1]
             src, src_values = sources[level]
-            factor = schedule[level].correspondence_factor or self.correspondence_factor
+            factor = self._pair_factor(schedule[level], geometric=True)
             pose, used, condition, converged = self._lm(
                 src, src_values, targets[level], pose, sigma=sigma, max_iterations=self.release_iterations,
                 factor=factor,

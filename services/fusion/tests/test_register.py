@@ -276,6 +276,6 @@ def test_a_target_with_normals_fits_only_the_neighbours_it_reads() -> None:
     np.testing.assert_allclose(target.gradients, full)
     rows = np.arange(0, len(down), 7)
     np.testing.assert_allclose(
-        colour_gradients(down.points, down.normals, down.intensity(), index[rows], rows=rows, rows_index=True),
+        colour_gradients(down.points, down.normals, down.intensity(), index[rows], rows=rows),
         full[rows],
     )
