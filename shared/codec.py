@@ -108,33 +108,36 @@ def _chunks(fields: dict[str, Any]) -> list[Any]:
     packer = _packer()
     packer.reset()  # in case an earlier call failed half-way
     out: list[Any] = []
-
-    def walk(value: Any) -> None:
-        kind = type(value)
-        if kind is dict:
-            packer.pack_map_header(len(value))
-            for k, v in value.items():
-                packer.pack(k)
-                if type(v) in _CONTAINERS:
-                    walk(v)
-                else:
-                    packer.pack(v)
-        elif kind is list or kind is tuple:
-            packer.pack_array_header(len(value))
-            for v in value:
-                walk(v)
-        elif (kind is memoryview or kind is bytearray) and len(value) >= _LARGE_BIN:
-            out.append(packer.bytes())
-            packer.reset()
-            out.append(_bin_header(len(value)))
-            out.append(value)
-        else:
-            packer.pack(value)
-
-    walk(fields)
+    _walk(fields, packer, out)
     out.append(packer.bytes())
     packer.reset()
     return out
+
+
+def _walk(value: Any, packer: msgpack.Packer, out: list[Any]) -> None:
+    # A module function, not a closure: a recursive closure refers to itself through its cell,
+    # and that cycle would keep the message's arrays (views of a received payload) alive until
+    # the cyclic garbage collector ran, so every received frame would land in fresh pages.
+    kind = type(value)
+    if kind is dict:
+        packer.pack_map_header(len(value))
+        for k, v in value.items():
+            packer.pack(k)
+            if type(v) in _CONTAINERS:
+                _walk(v, packer, out)
+            else:
+                packer.pack(v)
+    elif kind is list or kind is tuple:
+        packer.pack_array_header(len(value))
+        for v in value:
+            _walk(v, packer, out)
+    elif (kind is memoryview or kind is bytearray) and len(value) >= _LARGE_BIN:
+        out.append(packer.bytes())
+        packer.reset()
+        out.append(_bin_header(len(value)))
+        out.append(value)
+    else:
+        packer.pack(value)
 
 
 def encode(message: Message, *, allocate: Callable[[int], bytearray] | None = None) -> bytes | bytearray:

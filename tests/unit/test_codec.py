@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import gc
+import weakref
+
 import msgpack
 import numpy as np
 import pytest
@@ -85,6 +88,23 @@ def test_rgbd_frame_round_trips_without_copying(h: int, w: int, prior: bool) -> 
     assert not decoded.depth.flags.writeable
     if len(payload) >= 16 * 1024:
         assert np.shares_memory(decoded.colour, np.frombuffer(payload, np.uint8))
+
+
+def test_encoding_a_received_frame_leaves_no_reference_cycle() -> None:
+    """A re-published frame is freed as soon as its last reference goes, not at the next
+    cyclic collection: until then its payload stays mapped and the next one lands in fresh
+    pages (an echo's copy out of Zenoh took 4x as long)."""
+    points = np.ones((10_000, 3), np.float32)
+    payload = bytes(codec.encode(PointCloud(stamp_nanos=1, points=points)))
+    gc.disable()
+    try:
+        received = codec.decode(payload, PointCloud)
+        codec.encode(received)
+        watch = weakref.ref(received.points)
+        del received
+        assert watch() is None
+    finally:
+        gc.enable()
 
 
 def test_large_payload_is_plain_msgpack() -> None:
