@@ -28,7 +28,7 @@ from .cloud import Cloud
 from .coarse import fpfh_ransac
 from .config import FusionSettings, RegistrationConfig
 from .dedup import first_of_close_pairs
-from .mesh import TriangleMesh, poisson_mesh
+from .mesh import TriangleMesh, poisson_mesh, poisson_mesh_apart
 from .model import Model
 from .normals import estimate_normals, neighbours
 from .preprocess import FrameError, check_frame, points_from_rgbd, radius_outlier_mask
@@ -123,10 +123,12 @@ class Fusion:
                 duration_ms=(time.perf_counter() - start) * 1e3,
             )
 
-    def mesh(self) -> TriangleMesh:
-        """Screened Poisson mesh of the model as it is now."""
+    def mesh(self, cloud: Cloud | None = None, *, apart: bool = False) -> TriangleMesh:
+        """Screened Poisson mesh of ``cloud`` (default: the model as it is now), with the mesh
+        settings; ``apart`` builds it in a child process (see :func:`poisson_mesh_apart`)."""
         m = self.settings.mesh
-        return poisson_mesh(self.model.cloud(), depth=m.depth, density_quantile=m.density_quantile, scale=m.scale)
+        build = poisson_mesh_apart if apart else poisson_mesh
+        return build(self.model.cloud() if cloud is None else cloud, depth=m.depth, density_quantile=m.density_quantile, scale=m.scale)
 
     # Private interface ----------------------------------------------------------------------
     def _register(self, frame: RGBDFrame, start: float) -> FrameStats:

@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from .baselines import to_open3d
 from .cloud import Cloud
 
-__all__ = ["TriangleMesh", "is_watertight", "poisson_mesh"]
+__all__ = ["TriangleMesh", "is_watertight", "poisson_mesh", "poisson_mesh_apart"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -61,6 +64,19 @@ def poisson_mesh(cloud: Cloud, *, depth: int = 9, density_quantile: float = 0.05
         colours,
         np.asarray(mesh.vertex_normals).copy(),
     )
+
+
+def poisson_mesh_apart(cloud: Cloud, **options: Any) -> TriangleMesh:
+    """:func:`poisson_mesh` in a child process, for a caller that must stay responsive.
+
+    Open3D's Poisson holds the GIL for its whole run (tens of seconds for a cell's model on two
+    loaded cores): in the caller's process it would stop every other thread for that long, a
+    service's event loop and its Zenoh callbacks among them. A child that dies (killed, out of
+    memory) raises ``BrokenProcessPool`` here.
+    """
+    # spawn, not fork: forking a process that runs Zenoh's threads is not safe
+    with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        return pool.submit(poisson_mesh, cloud, **options).result()
 
 
 def is_watertight(mesh: TriangleMesh) -> bool:

@@ -107,10 +107,11 @@ class _Node:
         return await asyncio.to_thread(self.cloud_message)
 
     def _mesh(self) -> Mesh:
-        with self.lock:
+        with self.lock:  # only for the snapshot: frames go on being fused while it meshes
             if len(self.fusion.model) < 100:
                 raise InputError(f"the model has {len(self.fusion.model)} points: too few for a mesh")
-            mesh = self.fusion.mesh()
+            cloud = self.fusion.model.cloud()
+        mesh = self.fusion.mesh(cloud, apart=True)
         return Mesh(
             stamp_nanos=time.time_ns(),
             frame_id="world",

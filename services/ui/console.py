@@ -149,6 +149,7 @@ class Console:
         self.mesh_frame: bytes | None = None
         self.mesh_triangles = 0
         self.mesh_stamp = -1
+        self.mesh_shown = asyncio.Event()  # set by every new mesh (reply or publication)
         self.detections: Detections | None = None
         self.templates: dict[str, bytes] = {}
         self.template_requests: set[str] = set()
@@ -271,6 +272,7 @@ class Console:
             header, {"vertices": shown.vertices, "triangles": shown.triangles, "colours": shown.colours}
         )
         self.broadcast(self.mesh_frame, coalesce="mesh")
+        self.mesh_shown.set()
 
     def on_detections(self, found: Detections) -> None:
         self.detections = found
@@ -641,14 +643,23 @@ class Console:
         problem = self._not_running("fusion")
         if problem:
             raise InputError(problem)
-        mesh = await self._timed(
-            "Reconstruction: Screened Poisson on the model",
-            self._first_reply(keys.fusion_mesh(self.cell), Mesh, self.settings.tasks.reconstruct_timeout_s),
-        )
-        if mesh is None:
-            raise InputError("fusion did not answer in time")
-        self.on_mesh(mesh)
-        self.say(f"Reconstruction done: a mesh of {len(mesh.triangles)} triangles.")
+        timeout_s = self.settings.tasks.reconstruct_timeout_s
+        started = time.monotonic()
+        self.mesh_shown.clear()
+        text = "Reconstruction: Screened Poisson on the model"
+        mesh = await self._timed(text, self._first_reply(keys.fusion_mesh(self.cell), Mesh, timeout_s))
+        if mesh is not None:
+            self.on_mesh(mesh)
+        else:
+            # A reply is lost with the link it was to come back on (a reconnection); fusion also
+            # publishes the mesh, and the subscription outlives the link.
+            left_s = max(timeout_s - (time.monotonic() - started), 0.0)
+            with contextlib.suppress(TimeoutError):
+                await self._timed(text, asyncio.wait_for(self.mesh_shown.wait(), left_s))
+            if not self.mesh_shown.is_set():
+                raise InputError("fusion did not answer in time")
+            log.warning("the mesh query ended with no reply; the published mesh came")
+        self.say(f"Reconstruction done: a mesh of {self.mesh_triangles} triangles.")
 
     async def _initialize(self, command: dict[str, Any]) -> None:
         problem = self._not_running("detector")

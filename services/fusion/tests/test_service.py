@@ -63,7 +63,21 @@ async def scenario(livingroom) -> dict[str, object]:
         out["stats"].append(await next_stats(stats_sub))
         out["published_cloud"] = await clouds_sub.next(5.0)
         out["cloud"] = [c async for c in bus.query(keys.fusion_cloud(cell), PointCloud, timeout_s=30)]
-        out["mesh"] = [m async for m in bus.query(keys.fusion_mesh(cell), Mesh, timeout_s=60)]
+        # While the mesh is built (in a child process) frames go on being fused.
+        answered: list[str] = []
+
+        async def mesh() -> list[Mesh]:
+            replies = [m async for m in bus.query(keys.fusion_mesh(cell), Mesh, timeout_s=60)]
+            answered.append("mesh")
+            return replies
+
+        mesh_request = asyncio.create_task(mesh())
+        await asyncio.sleep(0.2)
+        bus.publish(camera, frames[1].model_copy(update={"sequence": 13}))
+        out["fused_meanwhile"] = await next_stats(stats_sub)
+        answered.append("frame")
+        out["mesh"] = await mesh_request
+        out["answered"] = answered
         out["reset"] = [c async for c in bus.query(keys.fusion_reset(cell), PointCloud, timeout_s=30)]
         try:
             out["mesh_after_reset"] = [m async for m in bus.query(keys.fusion_mesh(cell), Mesh, timeout_s=30)]
@@ -98,6 +112,7 @@ def test_service_fuses_frames_and_reports_bad_ones(livingroom) -> None:
     assert len(published.points) == good[0].model_points
     (cloud,) = out["cloud"]  # type: ignore[misc]
     assert len(cloud.points) == after.model_points and cloud.normals is not None
+    assert out["answered"] == ["frame", "mesh"] and out["fused_meanwhile"].ok  # not held up by the mesh
     (mesh,) = out["mesh"]  # type: ignore[misc]
     assert len(mesh.triangles) > 1000
     lo, hi = cloud.points.min(axis=0), cloud.points.max(axis=0)

@@ -9,7 +9,7 @@ from scipy.spatial import cKDTree
 from telepick.datasets import load_frame
 from telepick.fusion.cloud import Cloud
 from telepick.fusion.dedup import new_point_mask
-from telepick.fusion.mesh import is_watertight, poisson_mesh
+from telepick.fusion.mesh import is_watertight, poisson_mesh, poisson_mesh_apart
 from telepick.fusion.metrics import rpe_from_trajectories
 from telepick.fusion.model import Model
 from telepick.fusion.preprocess import pass_through, points_from_rgbd, radius_outlier_removal
@@ -124,6 +124,16 @@ def test_poisson_trimming_removes_the_invented_surface() -> None:
     assert not is_watertight(trimmed)
     with pytest.raises(ValueError):
         poisson_mesh(Cloud(half.points), depth=6)
+
+
+def test_poisson_in_a_child_process_is_the_same_mesh() -> None:
+    here = poisson_mesh(sphere(), depth=6, density_quantile=0.1)
+    apart = poisson_mesh_apart(sphere(), depth=6, density_quantile=0.1)
+    # (Open3D's threads may order ties differently: the same surface, not the same triangle list.)
+    assert len(here.triangles) > 100 and abs(len(apart.triangles) - len(here.triangles)) < 0.01 * len(here.triangles)
+    assert cKDTree(here.vertices).query(apart.vertices)[0].max() < 1e-3
+    with pytest.raises(ValueError, match="needs normals"):  # the child's error reaches the caller
+        poisson_mesh_apart(Cloud(sphere().points), depth=6)
 
 
 def test_rpe_is_zero_for_the_truth_and_sees_a_step() -> None:

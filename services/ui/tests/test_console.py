@@ -15,6 +15,7 @@ from telepick.messages import (
     Detection,
     Detections,
     FrameStats,
+    Mesh,
     ObjectTemplate,
     PointCloud,
     StopCommand,
@@ -71,6 +72,29 @@ def test_stop_publishes_at_once_and_ends_the_running_task() -> None:
         assert console.task is None
         assert any("stopped" in e["text"] for e in console.activity)
         release.set()
+
+    asyncio.run(main())
+
+
+def test_reconstruction_takes_the_published_mesh_when_the_reply_is_lost() -> None:
+    async def main() -> None:
+        bus = InMemoryBus()
+        console = Console(UiSettings(), bus)
+        runner = asyncio.create_task(console.run())
+        await asyncio.sleep(0.05)
+        console.alive["fusion"] = True
+        vertices = np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0, 0, 0.1]], np.float32)
+        triangles = np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]], np.int32)
+
+        async def reply_lost(request: Request) -> None:  # publishes the mesh, its reply never comes
+            await asyncio.sleep(0.2)
+            bus.publish(keys.fusion_mesh("c1"), Mesh(stamp_nanos=7, vertices=vertices, triangles=triangles))
+
+        bus.serve(keys.fusion_mesh("c1"), reply_lost)
+        await asyncio.wait_for(console.handle({"cmd": "reconstruct"}), 5.0)
+        assert console.mesh_stamp == 7 and console.mesh_frame is not None
+        assert any("Reconstruction done: a mesh of 4 triangles" in e["text"] for e in console.activity)
+        runner.cancel()
 
     asyncio.run(main())
 
