@@ -53,6 +53,13 @@ class DetectionConfig(_Section):
     plane_sample: int = Field(default=8000, ge=0, description="Plane candidates scored on this many points (0: all)")
     max_planes: int = Field(default=3, ge=1, description="Support planes removed (later ones parallel to the first)")
     later_plane_fraction: float = Field(default=0.02, ge=0, le=1, description="Of the scene, for planes after the first")
+    later_plane_footprint: float = Field(
+        default=0.25, ge=0, le=1,
+        description="A plane after the first covers at least this share of the first's area (cells of "
+        "plane_cell_m): a layer of the support spreads over it (0.37-0.98 in the twin's scenes), parts' top faces "
+        "that happen to line up do not (0.01-0.10)",
+    )
+    plane_cell_m: float = Field(default=0.02, gt=0, description="Cell size of a plane's covered area")
     # Keypoints.
     harris_radius_m: float = Field(default=0.012, gt=0, description="Neighbourhood of the normals' covariance")
     harris_nms_radius_m: float = Field(default=0.01, gt=0, description="Non-maximum suppression radius")

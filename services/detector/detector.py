@@ -38,6 +38,7 @@ from typing import Any, TypeVar
 import numpy as np
 from scipy.spatial import cKDTree
 
+from telepick.errors import InputError
 from telepick.fusion.cloud import Cloud, transform_points
 from telepick.fusion.preprocess import query_workers
 from telepick.fusion.register import ColouredICP, Scale
@@ -295,6 +296,8 @@ class Detector:
             points = points[inside]
             colours = None if colours is None else colours[inside]
             normals = None if normals is None else np.asarray(normals)[inside]
+        if len(points) == 0:
+            raise InputError("the scene has no points" + (" inside the workspace box" if c.workspace_min_m else ""))
         raw = downsample(points, c.refine_voxel_m, colours=colours)
         cloud = downsample(points, c.voxel_m, colours=colours, normals=normals)
         everything = cloud.points  # the support too: what lies behind an object is seen past it
@@ -307,10 +310,10 @@ class Detector:
                     refine=c.viewpoint_refine, refine_sample=c.viewpoint_refine_sample,
                 )
             )  # fmt: skip
-        first = None
+        first, first_area = None, 0
         if c.remove_plane and len(cloud) >= 3:
             # The table (or floor) holds no object and most of the points: leave it out.
-            # Then parallel planes (a mat, a tray, a shelf) that hold a good part of it too.
+            # Then parallel layers (a fused scan's drift, a mat) that spread over a good part of it.
             total = len(cloud)
             for _ in range(c.max_planes):
                 found = fit_plane_ransac(cloud.points, distance_m=c.plane_distance_m, sample=c.plane_sample)
@@ -325,6 +328,7 @@ class Detector:
                     or abs(plane[:3] @ first[:3]) < 0.98
                     # Only the support's own noisy layers, never a part's top face.
                     or np.abs(cloud.points[inliers] @ first[:3] + first[3]).mean() > 3 * c.plane_distance_m
+                    or _area_cells(cloud.points[inliers], first, c.plane_cell_m) < c.later_plane_footprint * first_area
                 ):
                     break
                 if inliers.all():
@@ -335,9 +339,14 @@ class Detector:
                     # thick, and there are more of those points below the fit than objects above).
                     signed = cloud.points @ plane[:3] + plane[3]
                     far = 3 * c.plane_distance_m
-                    if np.count_nonzero(signed < -far) > np.count_nonzero(signed > far):
+                    below, above = np.count_nonzero(signed < -far), np.count_nonzero(signed > far)
+                    if below == above:  # nothing that tall: what stands beyond the band at all
+                        below = np.count_nonzero(signed < -c.plane_distance_m)
+                        above = np.count_nonzero(signed > c.plane_distance_m)
+                    if below > above:
                         plane = -plane
                     first = plane
+                    first_area = _area_cells(cloud.points[inliers], first, c.plane_cell_m)
                     keep = cloud.points @ plane[:3] + plane[3] > c.plane_distance_m
                     keep_raw = raw.points @ plane[:3] + plane[3] > c.plane_distance_m
                 else:
@@ -1042,6 +1051,12 @@ def _distinct(poses: np.ndarray, count: int, apart_m: float) -> list[np.ndarray]
 def scene_width(scene: PreparedScene, config: DetectionConfig) -> int:
     """Length of the scene's raw descriptors: 1344 with colours (and colour on), else 352."""
     return 1344 if (scene.colours is not None and config.colour) else 352
+
+
+def _area_cells(points: np.ndarray, plane: np.ndarray, cell_m: float) -> int:
+    """How many cells of ``cell_m`` the points cover once projected onto ``plane``: its area."""
+    on_plane = points - np.outer(points @ plane[:3] + plane[3], plane[:3])
+    return len(unique_ints(voxel_keys(on_plane, cell_m)))
 
 
 def view_evidence(

@@ -142,3 +142,46 @@ def test_symmetries_find_a_half_turn_off_the_principal_axes() -> None:
     assert np.allclose(syms[0], np.eye(4))
     assert any(np.trace(s[:3, :3].T @ half_turn_y) > 2.99 for s in syms[1:])
     assert len(symmetries(*read_mesh(asset_path(catalogue["tless_obj_09"])))) == 1
+
+
+def _table(rng: np.random.Generator, height: float = 0.0, step: float = 0.003) -> np.ndarray:
+    """A 0.5 m square table top at ``height``, with 1 mm of depth noise."""
+    g = np.arange(-0.25, 0.25, step)
+    xx, yy = np.meshgrid(g, g)
+    return np.c_[xx.ravel(), yy.ravel(), height + rng.normal(0, 0.001, xx.size)]
+
+
+def test_support_layers_go_and_parts_tops_in_line_stay(box_surface) -> None:
+    """A second layer of the table (a fused scan's drift, 10 mm up) is removed with it; the top
+    faces of six 13 mm high parts, in one plane by chance, are parts and stay."""
+    from telepick.detector.config import DetectionConfig
+    from telepick.detector.detector import Detector
+
+    rng = np.random.default_rng(4)
+    detector = Detector(DetectionConfig(visibility=False, cluster_hypotheses=False))
+
+    def on_table(height: float, layer: bool) -> tuple[np.ndarray, np.ndarray]:
+        faces, _ = box_surface(np.array([0.06, 0.06, height]), 0.003)
+        parts = np.vstack([faces + [x, y, height / 2] for x in (-0.15, 0.0, 0.15) for y in (-0.1, 0.1)])
+        support = [_table(rng)]
+        if layer:
+            drift = _table(rng, 0.01)
+            support.append(drift[drift[:, 0] > -0.1])  # most of the table, not all
+        return detector.prepare_scene(np.vstack([*support, parts])).points, parts
+
+    kept, parts = on_table(0.03, layer=True)
+    away = cKDTree(parts).query(kept)[0] > 0.01
+    assert np.count_nonzero(away) < 50, kept[away]  # both table layers gone
+    kept, parts = on_table(0.013, layer=False)
+    tops = parts[parts[:, 2] > 0.012]
+    assert np.mean(cKDTree(kept).query(tops)[0] < 0.004) > 0.9  # the top faces are all there
+
+
+def test_an_empty_scene_is_refused() -> None:
+    import pytest
+
+    from telepick.detector.detector import Detector
+    from telepick.errors import InputError
+
+    with pytest.raises(InputError, match="no points"):
+        Detector().prepare_scene(np.zeros((0, 3)))
