@@ -113,6 +113,11 @@ class DetectionConfig(_Section):
     min_inliers: int = Field(default=40, ge=1, description="Least supported model points")
     max_violation: float = Field(default=0.2, ge=0, le=1, description="Most scene points inside the model, per inlier")
     max_rmse_m: float = Field(default=0.003, gt=0, description="Most inlier RMSE after refinement")
+    max_noise_factor: float = Field(
+        default=2.0, ge=1,
+        description="Verification widens inlier_m and max_rmse_m for a part farther from the sensor than most of "
+        "the scene, by how the support plane's noise grows with range, up to this factor (1: never)",
+    )
     max_overlap: float = Field(default=0.3, ge=0, le=1, description="Most shared scene support with a better instance")
     max_instances: int = Field(default=10, ge=1, description="Most instances of one template")
     explained_m: float = Field(

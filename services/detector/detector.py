@@ -154,6 +154,10 @@ class PreparedScene:
     plane: np.ndarray | None = None  # the support plane (n, d), n towards the objects, when found
     viewpoint: np.ndarray | None = None  # the one sensor that saw it all (given or estimated), else None
     rays: tuple | None = field(default=None, repr=False)  # (tree of unit rays, ranges) of all points from it
+    # The support's noise grows as range**noise_exponent (fitted on its points, single views);
+    # reference_range_m: the median range of what stands on it.
+    noise_exponent: float = 0.0
+    reference_range_m: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -310,7 +314,7 @@ class Detector:
                     refine=c.viewpoint_refine, refine_sample=c.viewpoint_refine_sample,
                 )
             )  # fmt: skip
-        first, first_area = None, 0
+        first, first_area, exponent = None, 0, 0.0
         if c.remove_plane and len(cloud) >= 3:
             # The table (or floor) holds no object and most of the points: leave it out.
             # Then parallel layers (a fused scan's drift, a mat) that spread over a good part of it.
@@ -347,12 +351,20 @@ class Detector:
                         plane = -plane
                     first = plane
                     first_area = _area_cells(cloud.points[inliers], first, c.plane_cell_m)
+                    if seen_from is not None:  # on the sensor's own points: voxels average noise away
+                        sample = points[:: max(1, len(points) // 40000)]
+                        residual = sample @ plane[:3] + plane[3]
+                        on = np.abs(residual) <= c.plane_distance_m
+                        exponent = noise_exponent(sample[on], residual[on], seen_from)
                     keep = cloud.points @ plane[:3] + plane[3] > c.plane_distance_m
                     keep_raw = raw.points @ plane[:3] + plane[3] > c.plane_distance_m
                 else:
                     keep = ~inliers
                     keep_raw = np.abs(raw.points @ plane[:3] + plane[3]) > c.plane_distance_m
                 cloud, raw = cloud.select(keep), raw.select(keep_raw)
+        reference_range = 0.0
+        if seen_from is not None and len(cloud):
+            reference_range = float(np.median(np.linalg.norm(cloud.points - seen_from, axis=1)))
         tree = cKDTree(cloud.points)
         # Normals at the working resolution; given normals (or the viewpoint) only sign them.
         normals_ = surface_normals(
@@ -381,6 +393,7 @@ class Detector:
         return PreparedScene(
             cloud.points, normals_, cloud.colours, tree, keypoints, raw, oriented, len(harris),
             labels=labels, plane=plane, viewpoint=seen_from, rays=rays,
+            noise_exponent=exponent, reference_range_m=reference_range,
         )  # fmt: skip
 
     @_blas
@@ -813,6 +826,15 @@ class Detector:
         shape = (len(poses), len(sparse))
         return supported.reshape(shape).mean(axis=1) - through.reshape(shape).mean(axis=1)
 
+    def _noise_factor(self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray) -> float:
+        """How much noisier the scene is where the posed template is than at the reference
+        range (1 when nearer, or when the noise was not measured), up to ``max_noise_factor``."""
+        if scene.viewpoint is None or scene.noise_exponent <= 0 or scene.reference_range_m <= 0:
+            return 1.0
+        at = float(np.linalg.norm(pose[:3, :3] @ template.reference + pose[:3, 3] - scene.viewpoint))
+        factor = (at / scene.reference_range_m) ** scene.noise_exponent
+        return float(np.clip(factor, 1.0, self.config.max_noise_factor))
+
     def _support(
         self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray, distance_m: float
     ) -> tuple[float, np.ndarray, np.ndarray]:
@@ -927,7 +949,9 @@ class Detector:
     def _verify(self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray) -> Found | None:
         """The instance if the refined pose is well supported and contradicts nothing."""
         c = self.config
-        fitness, distance, index = self._support(scene, template, pose, c.inlier_m)
+        widen = self._noise_factor(scene, template, pose)
+        inlier_m = c.inlier_m * widen
+        fitness, distance, index = self._support(scene, template, pose, inlier_m)
         supported = np.isfinite(distance)
         inliers = int(supported.sum())
         if inliers < c.min_inliers:
@@ -935,7 +959,7 @@ class Detector:
         moved = transform_points(pose, template.points)
         evidence = None
         if scene.viewpoint is not None:
-            evidence = view_evidence(scene, moved, template.normals @ pose[:3, :3].T, 2 * c.inlier_m, c.voxel_m)
+            evidence = view_evidence(scene, moved, template.normals @ pose[:3, :3].T, 2 * inlier_m, c.voxel_m)
         seen, through = fitness, 0.0
         if evidence is None:
             if fitness < c.min_fitness:
@@ -953,7 +977,7 @@ class Detector:
             ):
                 return None
         rmse = float(np.sqrt(np.mean(distance[supported] ** 2)))
-        if rmse > c.max_rmse_m:
+        if rmse > c.max_rmse_m * widen:
             return None
         # Scene points inside the posed model (behind its surface by more than two inlier
         # distances) cannot be: a solid hides what is inside it.
@@ -961,7 +985,7 @@ class Detector:
         local = transform_points(np.linalg.inv(pose), scene.points[near])
         d, nearest = template.tree.query(local, workers=query_workers(len(local)))
         signed = np.einsum("ij,ij->i", local - template.points[nearest], template.normals[nearest])
-        inside = int(np.count_nonzero((signed < -2 * c.inlier_m) & (d > 2 * c.inlier_m)))
+        inside = int(np.count_nonzero((signed < -2 * inlier_m) & (d > 2 * inlier_m)))
         violation = inside / max(inliers, 1)
         if violation > c.max_violation:
             return None
@@ -977,7 +1001,7 @@ class Detector:
                     # Share of the cluster's points on the posed template's surface.
                     local = transform_points(np.linalg.inv(pose), scene.points[members])
                     d, _ = self._fine_tree(template).query(local, distance_upper_bound=c.explained_m, workers=1)
-                    cluster, coverage = label, float(np.mean(d <= 1.5 * c.inlier_m))
+                    cluster, coverage = label, float(np.mean(d <= 1.5 * inlier_m))
                     explained = float(np.mean(np.clip(1.0 - d / c.explained_m, 0.0, 1.0)))
         return Found(
             template.name,
@@ -1051,6 +1075,26 @@ def _distinct(poses: np.ndarray, count: int, apart_m: float) -> list[np.ndarray]
 def scene_width(scene: PreparedScene, config: DetectionConfig) -> int:
     """Length of the scene's raw descriptors: 1344 with colours (and colour on), else 352."""
     return 1344 if (scene.colours is not None and config.colour) else 352
+
+
+def noise_exponent(points: np.ndarray, residuals: np.ndarray, viewpoint: np.ndarray, bins: int = 8) -> float:
+    """The exponent ``k`` of ``noise ~ range**k``, fitted on a plane's points and residuals.
+
+    The points are split by range into ``bins`` equal groups; each group's noise is a robust
+    sigma of its residuals (1.4826 x the median absolute deviation); ``k`` is the slope of log
+    sigma against log range, clipped to [0, 3] (0 when too few points or ranges to tell).
+    """
+    if len(points) < 50 * bins:
+        return 0.0
+    ranges = np.linalg.norm(points - viewpoint, axis=1)
+    order = np.argsort(ranges)
+    groups = np.array_split(order, bins)
+    r = np.array([np.median(ranges[g]) for g in groups])
+    sigma = np.array([1.4826 * np.median(np.abs(residuals[g] - np.median(residuals[g]))) for g in groups])
+    if r[-1] < 1.2 * r[0] or np.any(sigma <= 0):
+        return 0.0
+    slope = np.polyfit(np.log(r), np.log(sigma), 1)[0]
+    return float(np.clip(slope, 0.0, 3.0))
 
 
 def _area_cells(points: np.ndarray, plane: np.ndarray, cell_m: float) -> int:

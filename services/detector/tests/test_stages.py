@@ -185,3 +185,17 @@ def test_an_empty_scene_is_refused() -> None:
 
     with pytest.raises(InputError, match="no points"):
         Detector().prepare_scene(np.zeros((0, 3)))
+
+
+def test_noise_exponent_follows_how_the_support_noise_grows_with_range() -> None:
+    from telepick.detector.detector import noise_exponent
+
+    rng = np.random.default_rng(7)
+    viewpoint = np.array([0.0, -0.6, 0.6])
+    points = np.c_[rng.uniform(-0.4, 0.4, 40000), rng.uniform(-0.3, 0.9, 40000), np.zeros(40000)]
+    ranges = np.linalg.norm(points - viewpoint, axis=1)
+    quadratic = rng.normal(0.0, 1.0, len(points)) * 0.001 * (ranges / 0.8) ** 2  # a stereo sensor's law
+    constant = rng.normal(0.0, 0.001, len(points))
+    assert abs(noise_exponent(points, quadratic, viewpoint) - 2.0) < 0.2
+    assert noise_exponent(points, constant, viewpoint) < 0.2
+    assert noise_exponent(points[:100], quadratic[:100], viewpoint) == 0.0  # too few to tell
