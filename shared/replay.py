@@ -73,7 +73,7 @@ def replay(
     loop: bool = False,
     should_stop: Callable[[], bool] = lambda: False,
     on_message: Callable[[int], None] | None = None,
-    wait_for_subscribers_s: float = 1.0,
+    wait_for_subscribers_s: float = 3.0,
 ) -> ReplayStats:
     """Publish ``messages`` with their recorded relative timing divided by ``rate``."""
     if rate <= 0:
@@ -82,7 +82,8 @@ def replay(
     if not messages:
         return stats
     # Declare every publisher first and give the router a moment to match them with subscribers,
-    # so the first messages are not published into the void.
+    # so the first messages are not published into the void (a second was too short for a
+    # loaded 2-core machine: a replay lost its first message in a CI run).
     publishers = {m.key for m in messages}
     for key in publishers:
         bus.publish_raw_prepare(key)

@@ -732,6 +732,7 @@ class _NoiseBank:
 
 
 _BANKS: dict[int, _NoiseBank] = {}
+_BANK_SEED = 20211
 _BANKS_LOCK = threading.Lock()
 
 
@@ -743,7 +744,10 @@ def _noise(
     with _BANKS_LOCK:
         bank = _BANKS.get(size)
         if bank is None:
-            bank = _BANKS[size] = _NoiseBank(size, np.random.default_rng(int(rng.integers(2**32))))
+            # A fixed seed, and no draw from the caller's generator: seeded from it, the first
+            # frame of a process drew once more than the later ones, so the same seed gave
+            # another scene depending on what the process had rendered before.
+            bank = _BANKS[size] = _NoiseBank(size, np.random.default_rng(_BANK_SEED))
     return bank.window(kind, size, rng, scale=scale, offset=offset).reshape(shape)
 
 

@@ -190,3 +190,14 @@ def test_prior_differs_from_truth_by_the_hand_eye_error(model, world, waypoints)
     exact = SimCamera(camera().model_copy(update={"hand_eye": cam.hand_eye.model_copy(update={"error_translation_m": 0.0, "error_rotation_deg": 0.0})}), model=model)
     frame, true = exact.frame(world, waypoints[0], stamp_nanos=0)
     np.testing.assert_allclose(np.asarray(frame.world_from_camera), true, atol=1e-12)
+
+
+def test_sensor_noise_depends_on_the_callers_generator_only() -> None:
+    """The same seed gives the same noise whether or not this process has drawn noise of that
+    size before (the twin's scenes are then the same in any process, in any order)."""
+    from telepick.capture.render import _noise
+
+    shape = (61, 67)  # a size no other test draws
+    first = _noise("normal", shape, np.random.default_rng(1)).copy()  # makes the bank
+    _noise("normal", shape, np.random.default_rng(99))
+    assert np.array_equal(_noise("normal", shape, np.random.default_rng(1)), first)
