@@ -348,7 +348,7 @@ class Detector:
                         below = np.count_nonzero(signed < -c.plane_distance_m)
                         above = np.count_nonzero(signed > c.plane_distance_m)
                     if below > above:
-                        plane = -plane
+                        plane, signed = -plane, -signed
                     first = plane
                     first_area = _area_cells(cloud.points[inliers], first, c.plane_cell_m)
                     if seen_from is not None:  # on the sensor's own points: voxels average noise away
@@ -356,7 +356,7 @@ class Detector:
                         residual = sample @ plane[:3] + plane[3]
                         on = np.abs(residual) <= c.plane_distance_m
                         exponent = noise_exponent(sample[on], residual[on], seen_from)
-                    keep = cloud.points @ plane[:3] + plane[3] > c.plane_distance_m
+                    keep = signed > c.plane_distance_m
                     keep_raw = raw.points @ plane[:3] + plane[3] > c.plane_distance_m
                 else:
                     keep = ~inliers
