@@ -511,7 +511,10 @@ class Detector:
                 out.append(best)  # not this template's cluster (or not one object's): no better twin
                 continue
             for turn in template.alternatives:
-                other = self._verify(scene, template, self._refine(scene, template, instance.scene_from_model @ turn))
+                # Refined on the instance's cluster alone: the box around a part in a packed
+                # scene also holds its neighbours, which pull the turned pose off.
+                turned = self._refine_on_cluster(scene, template, instance.scene_from_model @ turn, instance.cluster)
+                other = self._verify(scene, template, turned)
                 if other is not None and other.cluster == instance.cluster and _choice(other) > _choice(best):
                     best = other
             out.append(best)

@@ -75,3 +75,34 @@ def test_twin_fused_scan_every_part_found_where_it_lies() -> None:
             for f in mine
         ]
         assert min(errors) < 0.02 * diameter, (obj.name, errors)
+
+
+def test_a_flipped_part_in_a_packed_view_is_turned_back_on_its_own_cluster() -> None:
+    """A part found half-turned in a cluttered view (tless_obj_06, 32 % hidden, a neighbour
+    touching it) ends at its true pose: its turned twin is refined on its own cluster, where
+    the box around it would also hold the neighbour that pulls the turned pose off."""
+    from telepick.detector.bench import mssd, symmetries
+    from telepick.detector.detector import Detector
+    from telepick.detector.scenes import make_scene
+    from telepick.objectdb.files import load_model
+    from telepick.robot.assets import asset_path, object_catalogue, read_mesh
+
+    scene = make_scene(seed=1, objects=5, kind="view", elevation_deg=30.0, clutter=True)
+    part = next(o for o in scene.objects if o.name == "tless_obj_06")
+    assert 0.2 < part.occlusion < 0.5
+    path = asset_path(object_catalogue()["tless_obj_06"])
+    model = load_model(path)
+    detector = Detector()
+    template = detector.prepare_template("tless_obj_06", model.points, normals=model.normals)
+    prepared = detector.prepare_scene(scene.points, colours=scene.colours, normals=scene.normals)
+    vertices, triangles = read_mesh(path)
+    half_turn = np.diag([-1.0, -1.0, 1.0, 1.0])  # about the model's z, one of its near-symmetries
+    assert any(np.allclose(turn[:3, :3], half_turn[:3, :3], atol=0.05) for turn in template.alternatives)
+    flipped = detector.verify_pose(prepared, template, part.world_from_object @ half_turn)
+    assert flipped is not None and flipped.cluster >= 0
+    limit = 0.1 * float(np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0)))
+    syms = symmetries(vertices, triangles)
+    assert mssd(vertices, flipped.scene_from_model, part.world_from_object, syms) > limit  # a wrong pose
+    kept = detector._with_alternatives(prepared, template, [flipped])
+    assert len(kept) == 1
+    assert mssd(vertices, kept[0].scene_from_model, part.world_from_object, syms) < 0.5 * limit
