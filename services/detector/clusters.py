@@ -22,11 +22,13 @@ import itertools
 from collections.abc import Callable
 
 import numpy as np
+from scipy import ndimage
 from scipy.spatial import ConvexHull, cKDTree
 
 from .grouping import apply_poses, kabsch
 
 __all__ = [
+    "NearestGrid",
     "axis_rotations",
     "batched_icp",
     "facing_centres",
@@ -34,6 +36,42 @@ __all__ = [
     "initial_poses",
     "rest_rotations",
 ]
+
+
+class NearestGrid:
+    """Approximate nearest model points, looked up in a voxel grid around the model.
+
+    Each cell holds the model point of the nearest occupied cell (a distance transform of the
+    occupied cells), so a lookup is an index computation instead of a k-d tree descent: about
+    7x faster on the twin's templates. The point found is at most about two cell diagonals
+    farther than the true nearest one, which the batched ICP's first, wide pairings
+    (1-3 cm) do not notice. Queried like :class:`scipy.spatial.cKDTree` (``query`` with a
+    ``distance_upper_bound``: no neighbour is distance ``inf`` and index ``len(points)``).
+    """
+
+    def __init__(self, points: np.ndarray, cell_m: float, margin_m: float) -> None:
+        self.points = np.asarray(points, dtype=np.float64)
+        self.cell_m = cell_m
+        self.origin = self.points.min(axis=0) - margin_m  # farther out, nothing is within the margin
+        self.shape = np.ceil((self.points.max(axis=0) + margin_m - self.origin) / cell_m).astype(np.int64) + 1
+        cells = np.ravel_multi_index(np.floor((self.points - self.origin) / cell_m).astype(np.int64).T, self.shape)
+        owner = np.full(int(np.prod(self.shape)), -1, dtype=np.int64)
+        owner[cells] = np.arange(len(self.points))
+        nearest = ndimage.distance_transform_edt(
+            (owner < 0).reshape(self.shape), return_distances=False, return_indices=True
+        )
+        self.nearest = owner[np.ravel_multi_index(nearest.reshape(3, -1), self.shape)].astype(np.int32)
+
+    def query(
+        self, points: np.ndarray, distance_upper_bound: float = np.inf, workers: int = 1
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(distances, indices)`` of the (approximately) nearest model points."""
+        cells = np.floor((points - self.origin) / self.cell_m).astype(np.int64)
+        inside = np.all((cells >= 0) & (cells < self.shape), axis=1)
+        index = self.nearest[np.ravel_multi_index(np.where(inside[:, None], cells, 0).T, self.shape)]
+        distance = np.linalg.norm(points - self.points[index], axis=1)
+        far = ~inside | (distance > distance_upper_bound)
+        return np.where(far, np.inf, distance), np.where(far, len(self.points), index)
 
 
 def axis_rotations() -> np.ndarray:
@@ -235,6 +273,8 @@ def batched_icp(
     view: Callable[[np.ndarray], np.ndarray] | None = None,
     view_from: int = 0,
     view_gap: float = 0.1,
+    coarse: NearestGrid | None = None,
+    coarse_from_m: float = 0.015,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Trimmed point-to-point ICP of the cluster onto the model from every pose at once.
 
@@ -247,6 +287,10 @@ def batched_icp(
     again on the survivors, breaks the ties from then on: hypotheses within ``view_gap`` of the
     best share are ranked by it (a single view fits a flat part turned or flipped about as
     well; what the sensor saw of the model at each pose tells them apart).
+
+    With ``coarse`` (a :class:`NearestGrid` of ``model``), iterations pairing within
+    ``coarse_from_m`` or more look the model points up there: those run every hypothesis, and
+    their pairing is wide enough for its approximation; the later, tight ones use ``tree``.
     """
     poses = poses.copy()
     share = np.zeros(len(poses))
@@ -254,7 +298,8 @@ def batched_icp(
     last = len(thresholds) - 1
     for i, (threshold, count) in enumerate(zip(thresholds, keep, strict=True)):
         local = apply_poses(np.linalg.inv(poses), cluster)  # the cluster in each hypothesis' model frame
-        d, idx = tree.query(local.reshape(-1, 3), distance_upper_bound=threshold, workers=1)
+        lookup = coarse if coarse is not None and threshold >= coarse_from_m else tree
+        d, idx = lookup.query(local.reshape(-1, 3), distance_upper_bound=threshold, workers=1)
         d, idx = d.reshape(len(poses), -1), idx.reshape(len(poses), -1)
         w = np.isfinite(d).astype(float)
         share = w.mean(axis=1)

@@ -124,6 +124,10 @@ class DetectionConfig(_Section):
         default=0.008, gt=0,
         description="Cluster points this far from the posed model explain nothing (soft: 1 - d / this)",
     )
+    choice_coverage_power: float = Field(
+        default=4.0, ge=0,
+        description="Among a cluster's explanations, the share of its points each explains counts to this power",
+    )
     alternative_factor: float = Field(
         default=0.05, ge=0,
         description="Turns of a template that move 90% of it within this x diameter of itself are near-symmetries",
@@ -166,6 +170,13 @@ class DetectionConfig(_Section):
     )
     cluster_icp_keep: list[int] = Field(
         default=[10000, 10000, 48, 24, 12, 8, 6, 4], min_length=1, description="Hypotheses kept after each iteration"
+    )
+    cluster_grid_cell_m: float = Field(
+        default=0.002, ge=0,
+        description="Cell of the grid the batched ICP's wide pairings look nearest model points up in (0: k-d tree only)",
+    )
+    cluster_grid_from_m: float = Field(
+        default=0.015, gt=0, description="Batched ICP iterations pairing this far or farther use the grid"
     )
     cluster_view_ranking: bool = Field(
         default=True,

@@ -46,7 +46,7 @@ from telepick.fusion.voxelize import voxel_keys
 from telepick.objectdb.segment import euclidean_clusters, fit_plane_ransac
 
 from .arrays import unique_ints, unique_sorted
-from .clusters import batched_icp, hull_points, initial_poses, rest_rotations
+from .clusters import NearestGrid, batched_icp, hull_points, initial_poses, rest_rotations
 from .config import DetectionConfig
 from .descriptors import (
     SHOT_COLOUR_LENGTH,
@@ -515,7 +515,7 @@ class Detector:
                 # scene also holds its neighbours, which pull the turned pose off.
                 turned = self._refine_on_cluster(scene, template, instance.scene_from_model @ turn, instance.cluster)
                 other = self._verify(scene, template, turned)
-                if other is not None and other.cluster == instance.cluster and _choice(other) > _choice(best):
+                if other is not None and other.cluster == instance.cluster and self._choice(other) > self._choice(best):
                     best = other
             out.append(best)
         return self.resolve(out)
@@ -592,7 +592,7 @@ class Detector:
                 continue
             refined = self._refine(scene, template, pose)
             instance = self._verify(scene, template, refined)
-            if instance is not None and (best is None or _choice(instance) > _choice(best)):
+            if instance is not None and (best is None or self._choice(instance) > self._choice(best)):
                 best = instance
         if best is not None:
             found.append(best)
@@ -640,6 +640,7 @@ class Detector:
                 poses, cluster, template.tree, template.points,
                 thresholds=c.cluster_icp_thresholds_m, keep=c.cluster_icp_keep,
                 view=view, view_from=c.cluster_view_iteration, view_gap=c.cluster_share_gap,
+                coarse=self._grid(template), coarse_from_m=c.cluster_grid_from_m,
             )  # fmt: skip
             # The cluster lies on the model: a template that cannot explain most of it is not it.
             # ... and only poses about as good as the best are worth refining.
@@ -651,12 +652,25 @@ class Detector:
             for pose in _distinct(poses, c.cluster_refine, template.diameter_m * 0.05):
                 instance = self._verify(scene, template, self._refine_on_cluster(scene, template, pose, label))
                 if instance is not None and instance.cluster == label and (
-                    best is None or _choice(instance) > _choice(best)
+                    best is None or self._choice(instance) > self._choice(best)
                 ):
                     best = instance
             if best is not None:
                 found.append(best)
         return found
+
+    def _choice(self, found: Found) -> float:
+        """How well an instance explains its cluster: its support x how closely it explains the
+        cluster's points (soft, so a pose a few mm better wins over its near-symmetric twin) x
+        the share of them it explains at all, to ``choice_coverage_power`` (a cluster is one
+        object: a smaller template that leaves an end of it unexplained is not it, however well
+        the scene supports its own visible surface) x, in a single view, that visible share
+        (support alone favours the larger template, and the twin that predicts more surface
+        than was seen)."""
+        if found.cluster < 0:
+            return found.score * (found.seen if found.viewed else 1.0)
+        coverage = found.coverage**self.config.choice_coverage_power
+        return found.score * found.explained * coverage * (found.seen if found.viewed else 1.0)
 
     def resolve(self, candidates: list[Found]) -> list[Found]:
         """Best first; drop an instance whose scene support a better one mostly claims.
@@ -671,7 +685,7 @@ class Detector:
             for candidate in candidates:
                 if candidate.cluster < 0:
                     rest.append(candidate)
-                elif candidate.cluster not in best or _choice(candidate) > _choice(best[candidate.cluster]):
+                elif candidate.cluster not in best or self._choice(candidate) > self._choice(best[candidate.cluster]):
                     best[candidate.cluster] = candidate
             candidates = rest + list(best.values())
         kept: list[Found] = []
@@ -880,6 +894,14 @@ class Detector:
 
         return _once(template.cache, "facing", make)
 
+    def _grid(self, template: PreparedTemplate) -> NearestGrid | None:
+        """The template's nearest-point grid for the batched ICP (built once; None: off)."""
+        c = self.config
+        if c.cluster_grid_cell_m <= 0:
+            return None
+        margin = max(c.cluster_icp_thresholds_m)
+        return _once(template.cache, "grid", lambda: NearestGrid(template.points, c.cluster_grid_cell_m, margin))
+
     @staticmethod
     def _fine_tree(template: PreparedTemplate) -> cKDTree:
         """A k-d tree of the template at the refinement voxel (built once)."""
@@ -1024,15 +1046,6 @@ class Detector:
             through,
             evidence is not None,
         )
-
-
-def _choice(found: Found) -> float:
-    """How well an instance explains its cluster: its support x how closely it explains the
-    cluster's points (soft, so a pose a few mm better wins over its near-symmetric twin) x, in a
-    single view, the share of the model's visible surface the scene supports (support alone
-    favours the larger template, and the twin that predicts more surface than was seen)."""
-    share = found.explained if found.cluster >= 0 else 1.0
-    return found.score * share * (found.seen if found.viewed else 1.0)
 
 
 def near_symmetries(points: np.ndarray, tree: cKDTree, factor: float, count: int) -> np.ndarray:

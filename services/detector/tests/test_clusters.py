@@ -25,6 +25,28 @@ def test_euclidean_clusters_separate_blobs_and_drop_noise() -> None:
     assert all(len(set(labels[i * 200 : (i + 1) * 200])) == 1 for i in range(3))
 
 
+def test_nearest_grid_finds_nearly_the_nearest_model_point() -> None:
+    """The grid's neighbour is within two cell diagonals of the k-d tree's, the bound is kept,
+    and a point beyond the grid has none (as cKDTree reports it: inf, len(points))."""
+    from scipy.spatial import cKDTree
+
+    from telepick.detector.clusters import NearestGrid
+
+    rng = np.random.default_rng(1)
+    model = rng.uniform(-0.04, 0.04, (2000, 3))
+    grid = NearestGrid(model, 0.002, 0.03)
+    queries = np.r_[model[:1000] + rng.normal(0, 0.01, (1000, 3)), [[1.0, 1.0, 1.0]]]
+    exact, _ = cKDTree(model).query(queries, distance_upper_bound=0.02)
+    approx, index = grid.query(queries, distance_upper_bound=0.02)
+    both = np.isfinite(exact) & np.isfinite(approx)
+    assert both.mean() > 0.95
+    assert np.all(approx[both] >= exact[both] - 1e-12)
+    assert np.all(approx[both] - exact[both] < 2 * np.sqrt(3) * 0.002)
+    assert np.allclose(approx[both], np.linalg.norm(queries[both] - model[index[both]], axis=1))
+    assert np.all(approx[np.isfinite(approx)] <= 0.02)
+    assert approx[-1] == np.inf and index[-1] == len(model)
+
+
 def test_near_symmetries_of_a_box_are_its_half_turns() -> None:
     from scipy.spatial import cKDTree
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from telepick.detector.clusters import facing_centres, initial_poses, rest_rotations
-from telepick.detector.detector import Found, _choice
+from telepick.detector.detector import Detector, Found
 
 
 def _centre_errors(poses: np.ndarray, truth_centre: np.ndarray, size: np.ndarray) -> np.ndarray:
@@ -54,15 +54,28 @@ def test_facing_centres_leave_out_the_hidden_side() -> None:
     assert np.linalg.norm(centre - points.mean(axis=0)) > 0.004  # what facing alone gives: 5 mm off
 
 
-def _found(seen: float, viewed: bool) -> Found:
+def _found(seen: float, viewed: bool, *, score: float = 100.0, coverage: float = 0.9, explained: float = 0.7) -> Found:
     return Found(
-        "part", np.eye(4), 100.0, 0.3, 0.002, 100, 0.0, np.zeros(3), np.ones(3), np.arange(3),
-        cluster=0, coverage=0.9, explained=0.7, seen=seen, through=0.0, viewed=viewed,
+        "part", np.eye(4), score, 0.3, 0.002, 100, 0.0, np.zeros(3), np.ones(3), np.arange(3),
+        cluster=0, coverage=coverage, explained=explained, seen=seen, through=0.0, viewed=viewed,
     )  # fmt: skip
 
 
 def test_choice_in_a_single_view_prefers_the_supported_visible_surface() -> None:
     """Same support and cluster share: in a single view the explanation whose visible surface
     the scene supports more wins; without a view the share is not used."""
-    assert _choice(_found(0.85, True)) > _choice(_found(0.6, True))
-    assert _choice(_found(0.85, False)) == _choice(_found(0.6, False))
+    choice = Detector()._choice
+    assert choice(_found(0.85, True)) > choice(_found(0.6, True))
+    assert choice(_found(0.85, False)) == choice(_found(0.6, False))
+
+
+def test_choice_refuses_a_template_that_leaves_part_of_the_cluster_unexplained() -> None:
+    """The twin's view 2: a smaller part (tless_obj_25) posed on tless_obj_19's cluster has as
+    much support and more of its visible surface seen (it is smaller), but leaves an eighth of
+    the cluster unexplained; the part that explains all of it wins."""
+    smaller = _found(0.75, True, score=320.0, coverage=0.88, explained=0.64)
+    right = _found(0.63, True, score=317.0, coverage=0.98, explained=0.70)
+    assert Detector()._choice(right) > Detector()._choice(smaller)
+    from telepick.detector.config import DetectionConfig
+
+    assert Detector(DetectionConfig(choice_coverage_power=0))._choice(smaller) > Detector()._choice(right)
