@@ -52,3 +52,16 @@ def test_detect_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[
     assert "no such file" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         telepick(["detect", "scene.ply", "--template", "no-equals-sign"])
+
+
+def test_detect_files_prepares_side_by_side_as_on_one_thread(tmp_path: Path) -> None:
+    """Scene and templates prepared on two threads give the detections one thread gives."""
+    from telepick.detector.config import DetectionConfig
+    from telepick.detector.offline import detect_files
+
+    scene, _ = _scene(tmp_path)
+    catalogue = object_catalogue()
+    templates = [(name, asset_path(catalogue[name])) for name in ("tless_obj_06", "tless_obj_25", "tless_obj_04")]
+    one = detect_files(scene, templates, config=DetectionConfig(workers=1))
+    two = detect_files(scene, templates, config=DetectionConfig(workers=2))
+    assert one["detections"] and one["detections"] == two["detections"]
