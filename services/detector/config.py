@@ -118,6 +118,14 @@ class DetectionConfig(_Section):
         description="Verification widens inlier_m and max_rmse_m for a part farther from the sensor than most of "
         "the scene, by how the support plane's noise grows with range, up to this factor (1: never)",
     )
+    max_sink_m: float = Field(
+        default=0.005, ge=0,
+        description="A posed part reaching further than this below the support plane is refused (the plane's inlier distance)",
+    )
+    support_extent: float = Field(
+        default=2.0, gt=0,
+        description="The plane supports a part (max_sink_m) when it covers (this x the part's diameter)^2 or more",
+    )
     max_overlap: float = Field(default=0.3, ge=0, le=1, description="Most shared scene support with a better instance")
     max_instances: int = Field(default=10, ge=1, description="Most instances of one template")
     explained_m: float = Field(

@@ -158,6 +158,7 @@ class PreparedScene:
     # reference_range_m: the median range of what stands on it.
     noise_exponent: float = 0.0
     reference_range_m: float = 0.0
+    plane_area_m2: float = 0.0  # what the support plane's points cover (in plane_cell_m cells)
 
 
 @dataclass(frozen=True)
@@ -394,6 +395,7 @@ class Detector:
             cloud.points, normals_, cloud.colours, tree, keypoints, raw, oriented, len(harris),
             labels=labels, plane=plane, viewpoint=seen_from, rays=rays,
             noise_exponent=exponent, reference_range_m=reference_range,
+            plane_area_m2=first_area * c.plane_cell_m**2,
         )  # fmt: skip
 
     @_blas
@@ -872,6 +874,20 @@ class Detector:
         distance = np.where(found, distance, np.inf)
         return float(found.mean()), distance, index
 
+    def _sinks(self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray) -> bool:
+        """Whether the posed template reaches below the support plane by more than
+        ``max_sink_m``. Everything below that plane was cut from the scene, so no scene point
+        inside the model could show the fault there: a larger part posed on a smaller one's
+        points sinks into the table (8.5 mm in the twin's cluttered view 0).
+
+        Only a plane that spreads well beyond the part is its support (``support_extent``):
+        in a scene of parts alone the largest plane is a face of one of them."""
+        c = self.config
+        if scene.plane is None or scene.plane_area_m2 < (c.support_extent * template.diameter_m) ** 2:
+            return False
+        lowest = float((transform_points(pose, self._hull(template)) @ scene.plane[:3]).min() + scene.plane[3])
+        return lowest < -c.max_sink_m
+
     def _crop(self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray, cloud: Cloud) -> np.ndarray:
         """Indices of ``cloud`` inside the posed template's box enlarged by the margin."""
         local = transform_points(np.linalg.inv(pose), cloud.points)
@@ -979,7 +995,7 @@ class Detector:
         fitness, distance, index = self._support(scene, template, pose, inlier_m)
         supported = np.isfinite(distance)
         inliers = int(supported.sum())
-        if inliers < c.min_inliers:
+        if inliers < c.min_inliers or self._sinks(scene, template, pose):
             return None
         moved = transform_points(pose, template.points)
         evidence = None

@@ -128,3 +128,40 @@ def test_a_flipped_part_in_a_packed_view_is_turned_back_on_its_own_cluster() -> 
     kept = detector._with_alternatives(prepared, template, [flipped])
     assert len(kept) == 1
     assert mssd(vertices, kept[0].scene_from_model, part.world_from_object, syms) < 0.5 * limit
+
+
+def test_a_larger_part_sunk_into_the_table_does_not_take_a_smaller_ones_cluster() -> None:
+    """In the twin's cluttered view 0, tless_obj_21 posed on tless_obj_19's points explains
+    them as well as the right part, but only by reaching 8 mm into the table, where the plane
+    cut left no points that could refute it; refused for that, the cluster goes to obj_19."""
+    from telepick.detector.bench import mssd, symmetries
+    from telepick.detector.config import DetectionConfig
+    from telepick.detector.detector import Detector
+    from telepick.detector.scenes import make_scene
+    from telepick.objectdb.files import load_model
+    from telepick.robot.assets import asset_path, object_catalogue, read_mesh
+
+    scene = make_scene(seed=0, objects=4, kind="view", elevation_deg=25.0, clutter=True)
+    small = next(o for o in scene.objects if o.name == "tless_obj_19")
+    catalogue = object_catalogue()
+
+    def detect(config: DetectionConfig) -> list:
+        detector = Detector(config)
+        templates = []
+        for name in sorted({o.name for o in scene.objects}):
+            model = load_model(asset_path(catalogue[name]))
+            templates.append(detector.prepare_template(name, model.points, normals=model.normals))
+        prepared = detector.prepare_scene(scene.points, colours=scene.colours, normals=scene.normals)
+        return detector.detect(prepared, templates)
+
+    def near(found: list, name: str) -> list:
+        return [f for f in found if f.name == name and np.linalg.norm(f.scene_from_model[:3, 3] - small.world_from_object[:3, 3]) < 0.02]
+
+    unchecked = detect(DetectionConfig(max_sink_m=1.0))
+    assert near(unchecked, "tless_obj_21") and not near(unchecked, "tless_obj_19")
+    found = detect(DetectionConfig())
+    assert not near(found, "tless_obj_21")
+    [mine] = near(found, "tless_obj_19")
+    vertices, triangles = read_mesh(asset_path(catalogue["tless_obj_19"]))
+    limit = 0.1 * float(np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0)))
+    assert mssd(vertices, mine.scene_from_model, small.world_from_object, symmetries(vertices, triangles)) < limit
