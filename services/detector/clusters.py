@@ -45,7 +45,7 @@ class NearestGrid:
     occupied cells), so a lookup is an index computation instead of a k-d tree descent: about
     7x faster on the twin's templates. The point found is at most about two cell diagonals
     farther than the true nearest one, which the batched ICP's first, wide pairings
-    (1-3 cm) do not notice. Queried like :class:`scipy.spatial.cKDTree` (``query`` with a
+    (1.5-3 cm) do not notice. Queried like :class:`scipy.spatial.cKDTree` (``query`` with a
     ``distance_upper_bound``: no neighbour is distance ``inf`` and index ``len(points)``).
     """
 
@@ -274,7 +274,7 @@ def batched_icp(
     view_from: int = 0,
     view_gap: float = 0.1,
     coarse: NearestGrid | None = None,
-    coarse_from_m: float = 0.015,
+    coarse_from_m: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Trimmed point-to-point ICP of the cluster onto the model from every pose at once.
 
