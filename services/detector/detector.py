@@ -669,10 +669,10 @@ class Detector:
         the scene supports its own visible surface) x, in a single view, that visible share
         (support alone favours the larger template, and the twin that predicts more surface
         than was seen)."""
+        seen = found.seen if found.viewed else 1.0
         if found.cluster < 0:
-            return found.score * (found.seen if found.viewed else 1.0)
-        coverage = found.coverage**self.config.choice_coverage_power
-        return found.score * found.explained * coverage * (found.seen if found.viewed else 1.0)
+            return found.score * seen
+        return found.score * found.explained * found.coverage**self.config.choice_coverage_power * seen
 
     def resolve(self, candidates: list[Found]) -> list[Found]:
         """Best first; drop an instance whose scene support a better one mostly claims.
@@ -990,12 +990,14 @@ class Detector:
     def _verify(self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray) -> Found | None:
         """The instance if the refined pose is well supported and contradicts nothing."""
         c = self.config
+        if self._sinks(scene, template, pose):  # a few hull points: before the support's queries
+            return None
         widen = self._noise_factor(scene, template, pose)
         inlier_m = c.inlier_m * widen
         fitness, distance, index = self._support(scene, template, pose, inlier_m)
         supported = np.isfinite(distance)
         inliers = int(supported.sum())
-        if inliers < c.min_inliers or self._sinks(scene, template, pose):
+        if inliers < c.min_inliers:
             return None
         moved = transform_points(pose, template.points)
         evidence = None
