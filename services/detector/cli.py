@@ -56,7 +56,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--template", type=_template_argument, action="append", required=True, metavar="NAME=FILE",
                    help="a template: mesh (PLY/STL/OBJ) or point cloud; repeatable")
     p.add_argument("--out", type=Path, metavar="FILE", help="write the JSON here (default: stdout)")
-    p.add_argument("--scale", type=float, default=1.0, help="metres per file unit, for scene and templates (0.001: mm)")
+    p.add_argument("--scale", type=float, help="metres per file unit, for scene and templates (0.001: mm; default: millimetres when a template is over 5 units across, else metres)")
     p.add_argument("--viewpoint", type=float, nargs=3, metavar=("X", "Y", "Z"),
                    help="where the scene was seen from (orients normals when the file has none)")
     p.add_argument("--threshold", type=float, help="squared descriptor distance for a correspondence (default 0.45)")

@@ -40,6 +40,7 @@ from scipy.spatial import cKDTree
 
 from telepick.errors import InputError
 from telepick.fusion.cloud import Cloud, transform_points
+from telepick.fusion.normals import estimate_normals, neighbours
 from telepick.fusion.preprocess import query_workers
 from telepick.fusion.register import ColouredICP, Scale
 from telepick.fusion.voxelize import voxel_keys
@@ -67,7 +68,7 @@ from .grouping import (
 from .keypoints import harris3d
 from .surface import downsample, surface_normals
 from .threads import blas_threads, open3d_threads
-from .viewpoint import single_viewpoint
+from .viewpoint import bare_viewpoint, single_viewpoint
 
 __all__ = ["Detector", "Found", "PreparedScene", "PreparedTemplate", "grid_subsample"]
 
@@ -352,17 +353,19 @@ class Detector:
                         plane, signed = -plane, -signed
                     first = plane
                     first_area = _area_cells(cloud.points[inliers], first, c.plane_cell_m)
-                    if seen_from is not None:  # on the sensor's own points: voxels average noise away
-                        sample = points[:: max(1, len(points) // 40000)]
-                        residual = sample @ plane[:3] + plane[3]
-                        on = np.abs(residual) <= c.plane_distance_m
-                        exponent = noise_exponent(sample[on], residual[on], seen_from)
                     keep = signed > c.plane_distance_m
                     keep_raw = raw.points @ plane[:3] + plane[3] > c.plane_distance_m
                 else:
                     keep = ~inliers
                     keep_raw = np.abs(raw.points @ plane[:3] + plane[3]) > c.plane_distance_m
                 cloud, raw = cloud.select(keep), raw.select(keep_raw)
+        if c.visibility and seen_from is None and normals is None:
+            seen_from = self._bare_viewpoint(everything, first)
+        if seen_from is not None and first is not None:  # on the sensor's own points: voxels average noise away
+            sample = points[:: max(1, len(points) // 40000)]
+            residual = sample @ first[:3] + first[3]
+            on = np.abs(residual) <= c.plane_distance_m
+            exponent = noise_exponent(sample[on], residual[on], seen_from)
         reference_range = 0.0
         if seen_from is not None and len(cloud):
             reference_range = float(np.median(np.linalg.norm(cloud.points - seen_from, axis=1)))
@@ -370,7 +373,7 @@ class Detector:
         # Normals at the working resolution; given normals (or the viewpoint) only sign them.
         normals_ = surface_normals(
             cloud.points, tree, radius_m=c.normal_radius_m, knn=c.normal_knn,
-            viewpoint=viewpoint if cloud.normals is None else None,
+            viewpoint=seen_from if cloud.normals is None else None,
         )  # fmt: skip
         if cloud.normals is not None:
             flip = np.einsum("ij,ij->i", normals_, cloud.normals) < 0
@@ -381,7 +384,7 @@ class Detector:
         )  # fmt: skip
         grid = grid_subsample(cloud.points, c.scene_spacing_m) if c.scene_spacing_m > 0 else np.zeros(0, np.int64)
         keypoints = np.r_[harris, np.setdiff1d(grid, harris)].astype(np.int64)
-        oriented = normals is not None or viewpoint is not None
+        oriented = normals is not None or seen_from is not None
         labels = None
         if c.cluster_hypotheses:
             labels = euclidean_clusters(cloud.points, distance_m=c.cluster_radius_m, min_points=c.cluster_min_points)
@@ -397,6 +400,18 @@ class Detector:
             noise_exponent=exponent, reference_range_m=reference_range,
             plane_area_m2=first_area * c.plane_cell_m**2,
         )  # fmt: skip
+
+    def _bare_viewpoint(self, points: np.ndarray, plane: np.ndarray | None) -> np.ndarray | None:
+        """The sensor of a scene given as bare points (no normals): :func:`bare_viewpoint` on a
+        sample of the working points (the support too) with their normals' lines, above the
+        support plane when one was found."""
+        c = self.config
+        pick = np.arange(len(points))
+        if c.viewpoint_refine_sample and len(points) > c.viewpoint_refine_sample:
+            pick = np.random.default_rng(1).choice(len(points), c.viewpoint_refine_sample, replace=False)
+        index = neighbours(cKDTree(points), points[pick], k=c.normal_knn, radius_m=c.normal_radius_m)
+        lines = estimate_normals(points, index, centres=points[pick])
+        return bare_viewpoint(points[pick], lines, up=None if plane is None else plane[:3])
 
     @_blas
     def detect(self, scene: PreparedScene, templates: list[PreparedTemplate]) -> list[Found]:

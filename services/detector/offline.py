@@ -11,6 +11,8 @@ with ``pose`` the row-major 4x4 ``scene_from_model``.
 
 from __future__ import annotations
 
+import dataclasses
+import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -22,7 +24,10 @@ from telepick.errors import InputError
 from .config import DetectionConfig
 from .detector import Detector, Found
 
-__all__ = ["detect_files", "detections_json", "read_scene"]
+__all__ = ["detect_files", "detections_json", "file_scale", "read_scene"]
+
+log = logging.getLogger("telepick.detector")
+MAX_PART_M = 5.0  # no template in metres is this large; one in millimetres is
 
 
 def read_scene(path: Path | str) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
@@ -51,6 +56,15 @@ def read_scene(path: Path | str) -> tuple[np.ndarray, np.ndarray | None, np.ndar
     return points[finite], colours, normals
 
 
+def file_scale(extents: list[np.ndarray]) -> float:
+    """Metres per file unit, from the templates' extents: 0.001 (millimetres, as CAD and BOP
+    meshes are) when one is over ``MAX_PART_M`` across, else 1. A part the arm picks is a few
+    centimetres to a metre across, so no part in metres reaches that and none in millimetres
+    falls below it."""
+    largest = max((float(np.linalg.norm(e)) for e in extents), default=0.0)
+    return 0.001 if largest > MAX_PART_M else 1.0
+
+
 def detections_json(found: list[Found], time_s: float) -> dict:
     """The offline command's output for a list of instances."""
     return {
@@ -73,11 +87,12 @@ def detect_files(
     templates: list[tuple[str, Path | str]],
     *,
     config: DetectionConfig | None = None,
-    scale: float = 1.0,
+    scale: float | None = None,
     viewpoint: np.ndarray | None = None,
 ) -> dict:
     """Detect the templates (``(name, file)`` pairs) in the scene file; the JSON as a dict.
 
+    ``scale``: metres per file unit; None infers it from the templates (:func:`file_scale`).
     ``time_s`` covers template preparation and detection (not file reading).
     """
     from telepick.objectdb.files import load_model
@@ -85,8 +100,15 @@ def detect_files(
     if not templates:
         raise InputError("give at least one --template NAME=FILE")
     points, colours, normals = read_scene(scene_path)
-    points = points * scale
-    models = [(name, load_model(file, scale=scale)) for name, file in templates]
+    models = [(name, load_model(file)) for name, file in templates]
+    if scale is None:
+        scale = file_scale([np.ptp(m.points, axis=0) for _, m in models])
+        if scale != 1.0:
+            log.info("a template is over %.0f units across: the files are taken to be in millimetres", MAX_PART_M)
+    if scale != 1.0:
+        points = points * scale
+        models = [(name, dataclasses.replace(m, points=m.points * scale)) for name, m in models]
+        viewpoint = None if viewpoint is None else np.asarray(viewpoint, dtype=float) * scale
     detector = Detector(config)
     start = time.perf_counter()
     # The scene and the templates are prepared side by side on the detection's threads (their

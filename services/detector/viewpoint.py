@@ -12,20 +12,29 @@ Three cues, cheapest first:
    behind another's surface, and from a wrong one the table near each object shows through
    it (or the shadows behind the objects open up as holes). A search over positions in the
    cone for the fewest such conflicts refines the tip.
+
+Bare points (no normals in the file) have normals of unknown sign: :func:`bare_viewpoint` turns
+them towards each candidate position and searches the same conflicts over the half space above
+the support plane.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import numpy as np
 
 from .config import DetectionConfig
 
-__all__ = ["camera_frame_viewpoint", "lp_viewpoint", "single_viewpoint", "view_conflicts"]
+__all__ = ["bare_viewpoint", "camera_frame_viewpoint", "lp_viewpoint", "single_viewpoint", "view_conflicts"]
 
 _DEFAULTS = DetectionConfig.model_fields
 # Conflicts (per point) below which the start sees one depth layer and is kept unsearched: the
 # bench's estimated-normal views score 2-3 % there, flat exact-normal views 40 % and more.
 _ONE_LAYER = 0.05
+# The same for bare points (normals turned towards each candidate, so none faces away): the
+# twin's and ray-cast single views score 0.2-0.9 % at their best position, fused scans 1.6-2 %.
+_BARE_ONE_LAYER = 0.01
 
 
 def _unit_normals(points: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -135,29 +144,60 @@ def _directions(count: int) -> np.ndarray:
     return np.c_[s * np.cos(phi), s * np.sin(phi), z]
 
 
+def _spacing(points: np.ndarray) -> float:
+    """About the points' mean spacing (random neighbours lie closer than a grid's)."""
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(points).query(points[: min(len(points), 500)], k=2)
+    return 2 * float(np.median(d[:, 1]))
+
+
+def _unit(az: float, el: float) -> np.ndarray:
+    return np.array([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
+
+
+def _compass(cost: Callable[[np.ndarray], float], u: np.ndarray, best: float) -> tuple[np.ndarray, float]:
+    """From direction ``u``, azimuth/elevation steps of 4 degrees halved down to 0.5."""
+    p = np.array([np.arctan2(u[1], u[0]), np.arcsin(np.clip(u[2], -1, 1))])
+    step = np.radians(4.0)
+    while step > np.radians(0.5):
+        for q in (p + [step, 0], p - [step, 0], p + [0, step], p - [0, step]):
+            value = cost(_unit(*q))
+            if value < best:
+                p, best = q, value
+                break
+        else:
+            step /= 2
+    return _unit(*p), best
+
+
+def _nearest_range(cost: Callable[[np.ndarray], float], centre: np.ndarray, u: np.ndarray, near: float, far: float, count: int) -> np.ndarray:
+    """Moving in, the conflicts rise steeply once past the sensor, while moving out they only
+    level off: the nearest range whose conflicts are near the least."""
+    ranges = np.geomspace(near, far, 12)
+    values = np.array([cost(centre + r * u) for r in ranges])
+    ok = values <= 1.5 * values.min() + 0.002 * count
+    return centre + ranges[int(np.argmax(ok))] * u
+
+
 def refine_viewpoint(points: np.ndarray, normals: np.ndarray, start: np.ndarray, *, directions: int = 300) -> np.ndarray:
     """The position seeing the points as one depth layer (fewest :func:`view_conflicts`).
 
     Direction first, from afar (there occlusion still fixes the direction, and a far view is
     nearly orthographic, so range matters little): a coarse search over the normals' cone near
-    ``start``, then a compass search. Range last: moving in, the conflicts rise steeply once
-    past the sensor, while moving out they only level off, so the nearest range whose
-    conflicts are near the least is taken.
+    ``start``, then a compass search. Range last (:func:`_nearest_range`).
     """
-    from scipy.spatial import cKDTree
-
     centre = points.mean(axis=0)
-    d, _ = cKDTree(points).query(points[: min(len(points), 500)], k=2)
-    spacing = 2 * float(np.median(d[:, 1]))  # about the mean spacing (random neighbours lie closer)
+    spacing = _spacing(points)
     near = max(float(np.linalg.norm(start - centre)), 1e-3)
     radius = float(np.linalg.norm(points - centre, axis=1).max())
     far = max(3.0 * radius, 2 * near)
     toward = (start - centre) / near
 
-    def cost(u: np.ndarray, r: float) -> float:
-        return view_conflicts(points, normals, centre, centre + r * u, spacing)
+    def cost(at: np.ndarray) -> float:
+        return view_conflicts(points, normals, centre, at, spacing)
 
-    at_start = cost(toward, near)
+    at_start = cost(start)
     if at_start <= _ONE_LAYER * len(points):
         # The tip already sees about one layer (estimated normals graze at the outlines and
         # pin it down): spare the search.
@@ -168,32 +208,50 @@ def refine_viewpoint(points: np.ndarray, normals: np.ndarray, start: np.ndarray,
     to = dirs[:, None, :] * far + centre - points[few][None]
     facing = np.einsum("gij,ij->gi", to, normals[few]) > -0.05 * np.linalg.norm(to, axis=2)
     dirs = np.r_[toward[None], dirs[facing.mean(axis=1) > 0.97]]
-
-    def unit(az: float, el: float) -> np.ndarray:
-        return np.array([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
-
-    values = np.array([cost(u, far) for u in dirs])
-    u = dirs[int(np.argmin(values))]
-    best = float(values.min())
-    p = np.array([np.arctan2(u[1], u[0]), np.arcsin(np.clip(u[2], -1, 1))])
-    step = np.radians(4.0)
-    while step > np.radians(0.5):
-        for q in (p + [step, 0], p - [step, 0], p + [0, step], p - [0, step]):
-            value = cost(unit(*q), far)
-            if value < best:
-                p, best = q, value
-                break
-        else:
-            step /= 2
-    u = unit(*p)
+    values = np.array([cost(centre + far * u) for u in dirs])
+    u, best = _compass(lambda v: cost(centre + far * v), dirs[int(np.argmin(values))], float(values.min()))
     if at_start <= 4 * best + 0.02 * len(points):
         # About as good as the best direction; off by far, the table shows through the objects
         # in thousands of points.
         return start
-    ranges = np.geomspace(near, far, 12)
-    values = np.array([cost(u, r) for r in ranges])
-    ok = values <= 1.5 * values.min() + 0.002 * len(points)
-    return centre + ranges[int(np.argmax(ok))] * u
+    return _nearest_range(cost, centre, u, near, far, len(points))
+
+
+def bare_viewpoint(
+    points: np.ndarray, lines: np.ndarray, *, up: np.ndarray | None = None, directions: int = 150
+) -> np.ndarray | None:
+    """The sensor of a single view whose normals have no signs (a file of bare points), or None.
+
+    ``lines``: unit normals of unknown sign. Each candidate position turns them towards itself
+    and counts :func:`view_conflicts`: the origin first (a cloud in its sensor's frame), then
+    directions from afar over the half space ``up`` points into (the support plane's object
+    side: a sensor sees the parts standing on it), a compass search and the range as
+    :func:`refine_viewpoint` does. None when even the best position sees several depth layers
+    (a fused scan, seen from all around), or for fewer than 50 points.
+    """
+    if len(points) < 50:
+        return None
+    centre = points.mean(axis=0)
+    spacing = _spacing(points)
+
+    def cost(at: np.ndarray) -> float:
+        towards = np.einsum("ij,ij->i", lines, at - points) >= 0
+        return view_conflicts(points, np.where(towards[:, None], lines, -lines), centre, at, spacing)
+
+    one_layer = _BARE_ONE_LAYER * len(points)
+    low, high = points.min(axis=0), points.max(axis=0)
+    if not np.all((low < 0) & (high > 0)) and cost(np.zeros(3)) <= one_layer:
+        return np.zeros(3)
+    radius = float(np.linalg.norm(points - centre, axis=1).max())
+    far = 3.0 * radius
+    dirs = _directions(directions)
+    if up is not None:
+        dirs = dirs[dirs @ up > 0.05]
+    values = np.array([cost(centre + far * u) for u in dirs])
+    u, best = _compass(lambda v: cost(centre + far * v), dirs[int(np.argmin(values))], float(values.min()))
+    if best > one_layer:
+        return None
+    return _nearest_range(cost, centre, u, 0.3 * radius, far, len(points))
 
 
 def single_viewpoint(

@@ -65,3 +65,30 @@ def test_detect_files_prepares_side_by_side_as_on_one_thread(tmp_path: Path) -> 
     one = detect_files(scene, templates, config=DetectionConfig(workers=1))
     two = detect_files(scene, templates, config=DetectionConfig(workers=2))
     assert one["detections"] and one["detections"] == two["detections"]
+
+
+def test_detect_takes_millimetre_files_for_millimetres(tmp_path: Path) -> None:
+    """Scene and mesh in millimetres (as CAD and BOP files are), no --scale: the same pose,
+    in the files' units."""
+    import open3d as o3d
+
+    from telepick.detector.offline import file_scale
+
+    assert file_scale([np.array([0.06, 0.04, 0.03])]) == 1.0
+    assert file_scale([np.array([60.0, 40.0, 30.0])]) == 0.001
+    scene, truth = _scene(tmp_path)
+    cloud = o3d.io.read_point_cloud(str(scene))
+    cloud.scale(1000.0, center=(0.0, 0.0, 0.0))
+    o3d.io.write_point_cloud(str(tmp_path / "scene_mm.ply"), cloud)
+    vertices, triangles = read_mesh(asset_path(object_catalogue()["tless_obj_06"]))
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices * 1000.0), o3d.utility.Vector3iVector(np.array(triangles)))
+    o3d.io.write_triangle_mesh(str(tmp_path / "part_mm.ply"), mesh)
+    out = tmp_path / "detections.json"
+    assert telepick(["detect", str(tmp_path / "scene_mm.ply"), "--template", f"part={tmp_path / 'part_mm.ply'}",
+                     "--out", str(out)]) == 0  # fmt: skip
+    [found] = json.loads(out.read_text())["detections"]
+    pose = np.array(found["pose"])
+    assert np.linalg.norm(pose[:3, 3] - 1000.0 * truth[:3, 3]) < 3.0  # mm
+    r = pose[:3, :3].T @ truth[:3, :3]
+    assert np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1))) < 2.0
+    assert found["rmse"] > 0.05  # mm, not m

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from telepick.detector.surface import downsample
-from telepick.detector.viewpoint import lp_viewpoint, single_viewpoint
+from telepick.detector.viewpoint import bare_viewpoint, lp_viewpoint, single_viewpoint
 
 
 def _ray_cast_view(eye: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -72,3 +72,40 @@ def test_world_frame_view_is_refined_towards_the_sensor() -> None:
     assert _angle_deg(estimate - centre, eye - centre) < 12.0
     assert np.linalg.norm(estimate - eye) < 0.3
     assert np.linalg.norm(estimate - eye) < np.linalg.norm(tip - eye) - 0.1
+
+
+def _scrambled(normals: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The normals' lines only: each sign at random (a file of bare points, normals estimated)."""
+    lines = normals / np.linalg.norm(normals, axis=1)[:, None]
+    return lines * rng.choice([-1.0, 1.0], len(lines))[:, None]
+
+
+def test_bare_points_are_seen_from_near_the_sensor() -> None:
+    rng = np.random.default_rng(1)
+    az, el = -1.0, np.radians(45)
+    eye = 0.75 * np.array([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
+    points, normals = _ray_cast_view(eye, rng)
+    lines = _scrambled(normals, rng)
+    centre = points.mean(axis=0)
+    estimate = bare_viewpoint(points, lines, up=np.array([0.0, 0.0, 1.0]))
+    assert estimate is not None
+    assert _angle_deg(estimate - centre, eye - centre) < 12.0
+    assert np.linalg.norm(estimate - eye) < 0.3
+    # The same points in the sensor's frame: the origin.
+    z = (centre - eye) / np.linalg.norm(centre - eye)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    sensor_from_world = np.stack([x, np.cross(z, x), z])
+    in_sensor = (points - eye) @ sensor_from_world.T
+    assert np.allclose(bare_viewpoint(in_sensor, lines @ sensor_from_world.T), 0.0)
+
+
+def test_bare_fused_scan_has_no_one_sensor() -> None:
+    """Views from four sides merged: no position sees them as one depth layer."""
+    rng = np.random.default_rng(2)
+    views = []
+    for az in (0.3, 0.3 + np.pi / 2, 0.3 + np.pi, 0.3 + 1.5 * np.pi):
+        eye = 0.75 * np.array([np.cos(az) * np.cos(0.8), np.sin(az) * np.cos(0.8), np.sin(0.8)])
+        views.append(_ray_cast_view(eye, rng))
+    fused = downsample(np.concatenate([v[0] for v in views]), 0.004, normals=np.concatenate([v[1] for v in views]))
+    assert bare_viewpoint(fused.points, _scrambled(fused.normals, rng), up=np.array([0.0, 0.0, 1.0])) is None
