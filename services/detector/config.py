@@ -96,7 +96,9 @@ class DetectionConfig(_Section):
     poses_per_cluster: int = Field(default=4, ge=1, description="Distinct consensus poses kept per peak")
     refine_per_cluster: int = Field(default=2, ge=1, description="Best-supported poses refined per peak")
     hough_refine_per_object: int = Field(
-        default=2, ge=1, description="Coarse poses refined per scene cluster holding one object (best supported first)"
+        default=0, ge=0,
+        description="Coarse poses refined per scene cluster holding one object (best supported first; 0: none, the "
+        "cluster generator's starts and refinement on that cluster cover it: as many found, a quarter less time)",
     )
     min_coarse_fitness: float = Field(default=0.08, ge=0, le=1, description="Unrefined support needed to refine")
     coarse_ratio: float = Field(default=0.6, ge=0, le=1, description="Refined only within this of the best support")

@@ -424,11 +424,11 @@ class Detector:
         templates are resolved (a scale-out share: ``resolve`` of the shares' concatenation in
         the request's template order equals :meth:`detect`).
 
-        With ``workers`` > 1 the templates' generators and near-symmetry checks run on that
-        many threads (their k-d tree queries and large array operations let go of the GIL);
-        the result is the same as on one thread: merged in template order, each generator
-        seeded as on one thread, shared caches made once (see :func:`_once`)."""
-        workers = min(self.config.workers, 2 * len(templates))
+        With ``workers`` > 1 the templates run on that many threads (their k-d tree queries and
+        large array operations let go of the GIL); the result is the same as on one thread:
+        merged in template order, each generator seeded as on one thread, shared caches made
+        once (see :func:`_once`)."""
+        workers = min(self.config.workers, len(templates))
         if workers <= 1:
             out: list[Found] = []
             for template in templates:
@@ -442,52 +442,43 @@ class Detector:
         return self._verify(scene, template, np.asarray(pose, dtype=np.float64))
 
     @_blas
-    def detect_template(self, scene: PreparedScene, template: PreparedTemplate) -> list[Found]:
-        """Verified instances of one template (before conflicts with other templates)."""
+    def detect_template(
+        self, scene: PreparedScene, template: PreparedTemplate, *, from_colour: bool | None = None
+    ) -> list[Found]:
+        """Verified instances of one template (before conflicts with other templates).
+
+        The Hough generator's coarse poses come first: those off any one-object cluster are
+        refined as they are, those on one also start the cluster generator's batched ICP there
+        (``from_colour``: see :meth:`scene_descriptors`)."""
         c = self.config
-        found = self._hough_instances(scene, template) if c.hough_hypotheses else []
+        coarse = self._hough_coarse(scene, template, from_colour=from_colour) if c.hough_hypotheses else []
+        found = self._hough_instances(scene, template, coarse)
         if c.cluster_hypotheses and scene.labels is not None:
-            found += self._cluster_instances(scene, template)
+            starts: dict[int, list[np.ndarray]] = {}
+            for _, _, pose, label in coarse:
+                if label >= 0:
+                    starts.setdefault(label, []).append(pose)
+            found += self._cluster_instances(scene, template, starts)
         return self._with_alternatives(scene, template, found)
 
     def _threaded_candidates(
         self, scene: PreparedScene, templates: list[PreparedTemplate], workers: int
     ) -> list[Found]:
-        """:meth:`candidates` on ``workers`` threads: every (template, generator) first, then
-        every template's near-symmetries (they need both generators' instances)."""
-        c = self.config
+        """:meth:`candidates` on ``workers`` threads, a template per job."""
         plan = self._colour_plan(scene, templates)
-        jobs = [(i, "hough") for i in range(len(templates)) if c.hough_hypotheses]
-        if c.cluster_hypotheses and scene.labels is not None:
-            jobs += [(i, "cluster") for i in range(len(templates))]
-        # Dearest first (about its working points, see template_cost), so that the last job
-        # to start is a short one and no thread idles long at the end of a stage.
-        def cost(i: int) -> int:
-            return -len(templates[i].points)
-
-        jobs.sort(key=lambda job: (cost(job[0]), job))
         blas = self.config.blas_threads
 
-        def generate(i: int, kind: str) -> list[Found]:
+        def detect(i: int) -> list[Found]:
             # The caller holds the BLAS count; re-entered here so a worker never runs outside it.
             with blas_threads(blas):
-                if kind == "hough":
-                    return self._hough_instances(scene, templates[i], from_colour=plan[i])
-                return self._cluster_instances(scene, templates[i])
+                return self.detect_template(scene, templates[i], from_colour=plan[i])
 
-        def finish(i: int, found: list[Found]) -> list[Found]:
-            with blas_threads(blas):
-                return self._with_alternatives(scene, templates[i], found)
-
+        # Dearest first (about its working points, see template_cost), so that the last job to
+        # start is a short one and no thread idles long at the end.
+        order = sorted(range(len(templates)), key=lambda i: (-len(templates[i].points), i))
         with ThreadPoolExecutor(workers, thread_name_prefix="detect") as pool:
-            futures = {job: pool.submit(generate, *job) for job in jobs}
-            # Each template's instances as on one thread: the Hough generator's, then the clusters'.
-            found = [
-                [f for kind in ("hough", "cluster") if (i, kind) in futures for f in futures[(i, kind)].result()]
-                for i in range(len(templates))
-            ]
-            done = {i: pool.submit(finish, i, found[i]) for i in sorted(range(len(templates)), key=lambda i: (cost(i), i))}
-            return [f for i in range(len(templates)) for f in done[i].result()]
+            futures = {i: pool.submit(detect, i) for i in order}
+            return [f for i in range(len(templates)) for f in futures[i].result()]
 
     def _colour_plan(self, scene: PreparedScene, templates: list[PreparedTemplate]) -> list[bool | None]:
         """Per template, whether its shape-only scene descriptors come from colour SHOT.
@@ -537,11 +528,12 @@ class Detector:
             out.append(best)
         return self.resolve(out)
 
-    def _hough_instances(
+    def _hough_coarse(
         self, scene: PreparedScene, template: PreparedTemplate, *, from_colour: bool | None = None
-    ) -> list[Found]:
-        """The paper's generator: SHOT correspondences, Hough votes, refined, verified
-        (``from_colour``: see :meth:`scene_descriptors`)."""
+    ) -> list[tuple[int, float, np.ndarray, int]]:
+        """The paper's generator, up to its coarse poses: SHOT correspondences, Hough votes, a
+        pose per vote cluster. ``(peak, coarse fitness, pose, the one-object scene cluster it
+        lies on or -1)``, best supported first within each peak."""
         c = self.config
         if len(template.descriptors) == 0:
             return []
@@ -583,8 +575,18 @@ class Detector:
                 key=lambda x: -x[0],
             )
             coarse += [(peak, fitness, pose, label) for fitness, label, pose in ranked[: c.refine_per_cluster]]
-        # On a cluster that holds one object, only its best-supported coarse poses are refined
-        # (the cluster generator and the near-symmetries cover the rest of that object).
+        return coarse
+
+    def _hough_instances(
+        self, scene: PreparedScene, template: PreparedTemplate, coarse: list[tuple[int, float, np.ndarray, int]]
+    ) -> list[Found]:
+        """The paper's generator, its coarse poses (:meth:`_hough_coarse`) refined and verified:
+        per peak, the best instance."""
+        c = self.config
+        # On a cluster that holds one object only the best-supported coarse poses are refined,
+        # by default none: they start the cluster generator's batched ICP there, among its own
+        # starts, and are refined on that cluster alone. What this generator refines itself is
+        # what no one-object cluster holds: parts that touch.
         allowed: set[int] = set()
         by_label: dict[int, int] = {}
         for i in sorted(range(len(coarse)), key=lambda i: -coarse[i][1]):
@@ -632,9 +634,12 @@ class Detector:
 
         return _once(scene.cache, "clusters", make)
 
-    def _cluster_instances(self, scene: PreparedScene, template: PreparedTemplate) -> list[Found]:
-        """The second generator: per cluster, poses from principal axes and resting faces,
-        ranked by a batched ICP of the cluster onto the template, the best refined and verified."""
+    def _cluster_instances(
+        self, scene: PreparedScene, template: PreparedTemplate, starts: dict[int, list[np.ndarray]] | None = None
+    ) -> list[Found]:
+        """The second generator: per cluster, poses from principal axes and resting faces (and
+        ``starts``: more poses by cluster label), ranked by a batched ICP of the cluster onto
+        the template, the best refined and verified."""
         c = self.config
         rng = np.random.default_rng(0)
         found: list[Found] = []
@@ -650,6 +655,8 @@ class Detector:
                 normals=facing_normals if c.cluster_facing_cell_m > 0 else None, viewpoint=scene.viewpoint,
                 facing_cell_m=c.cluster_facing_cell_m, facing=facing,
             )  # fmt: skip
+            if starts and label in starts:
+                poses = np.concatenate([poses, np.stack(starts[label])])
             view = None
             if c.cluster_view_ranking and scene.viewpoint is not None:
                 view = functools.partial(self._view_support, scene, template)
