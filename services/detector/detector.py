@@ -14,7 +14,10 @@ scene; ``Detector.detect`` then runs, for each template::
     pose             per peak, the distinct poses most of its correspondences agree with
                      (Kabsch-refitted), ranked by how much of the model the scene supports
     refinement       fusion's LM-ICP of the scene points inside the instance's enlarged box onto
-                     the template (scene -> model: the model's unseen sides pair with nothing)
+                     the template (scene -> model: the model's unseen sides pair with nothing);
+                     a pose on a scene cluster that holds one object instead joins the second
+                     generator's starts there (principal axes and resting faces, a batched ICP
+                     of the cluster, the best refined on the cluster alone)
     verification     enough of the model supported, tight fit, no scene points inside the model
     near-symmetries  each kept instance's poses turned by the template's near-symmetries (a
                      face flipped, a quarter turn: what a noisy view confuses) are refined and

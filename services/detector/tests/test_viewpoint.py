@@ -109,3 +109,18 @@ def test_bare_fused_scan_has_no_one_sensor() -> None:
         views.append(_ray_cast_view(eye, rng))
     fused = downsample(np.concatenate([v[0] for v in views]), 0.004, normals=np.concatenate([v[1] for v in views]))
     assert bare_viewpoint(fused.points, _scrambled(fused.normals, rng), up=np.array([0.0, 0.0, 1.0])) is None
+
+
+def test_a_scene_of_bare_points_is_prepared_as_seen_from_its_sensor() -> None:
+    """No normals in the file: the prepared scene still has its sensor, and normals facing it."""
+    from telepick.detector.detector import Detector
+
+    rng = np.random.default_rng(4)
+    az, el = 0.7, np.radians(50)
+    eye = 0.75 * np.array([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
+    points, _ = _ray_cast_view(eye, rng)
+    scene = Detector().prepare_scene(points)
+    assert scene.oriented and scene.viewpoint is not None
+    assert np.linalg.norm(scene.viewpoint - eye) < 0.3
+    facing = np.einsum("ij,ij->i", scene.normals, scene.viewpoint - scene.points)
+    assert np.mean(facing > 0) > 0.97
