@@ -32,8 +32,9 @@ _DEFAULTS = DetectionConfig.model_fields
 # Conflicts (per point) below which the start sees one depth layer and is kept unsearched: the
 # bench's estimated-normal views score 2-3 % there, flat exact-normal views 40 % and more.
 _ONE_LAYER = 0.05
-# The same for bare points (normals turned towards each candidate, so none faces away): the
-# twin's and ray-cast single views score 0.2-0.9 % at their best position, fused scans 1.6-2 %.
+# The same for bare points (normals turned towards each candidate, so none faces away): ray-cast
+# single views of foreign meshes and of the tests' boxes score 0.1-0.3 % at their best position
+# (6000 points; their sensor frame's origin 0.3-0.7 %), fused scans 1.6-4 %.
 _BARE_ONE_LAYER = 0.01
 
 
