@@ -105,10 +105,8 @@ def detect_files(
         scale = file_scale([np.ptp(m.points, axis=0) for _, m in models])
         if scale != 1.0:
             log.info("a template is over %.0f units across: the files are taken to be in millimetres", MAX_PART_M)
-    if scale != 1.0:
-        points = points * scale
-        models = [(name, dataclasses.replace(m, points=m.points * scale)) for name, m in models]
-        viewpoint = None if viewpoint is None else np.asarray(viewpoint, dtype=float) * scale
+    points = points * scale
+    viewpoint = None if viewpoint is None else np.asarray(viewpoint, dtype=float) * scale
     detector = Detector(config)
     start = time.perf_counter()
     # The scene and the templates are prepared side by side on the detection's threads (their
@@ -116,7 +114,7 @@ def detect_files(
     with ThreadPoolExecutor(max(1, detector.config.workers)) as pool:
         scene_job = pool.submit(detector.prepare_scene, points, colours=colours, normals=normals, viewpoint=viewpoint)
         jobs = [
-            pool.submit(detector.prepare_template, name, m.points, normals=m.normals, colours=m.colours)
+            pool.submit(detector.prepare_template, name, m.points * scale, normals=m.normals, colours=m.colours)
             for name, m in models
         ]
         prepared = [job.result() for job in jobs]
@@ -127,5 +125,5 @@ def detect_files(
         for i, f in enumerate(found):
             pose = f.scene_from_model.copy()
             pose[:3, 3] /= scale
-            found[i] = type(f)(**{**f.__dict__, "scene_from_model": pose, "rmse_m": f.rmse_m / scale})
+            found[i] = dataclasses.replace(f, scene_from_model=pose, rmse_m=f.rmse_m / scale)
     return detections_json(found, elapsed)

@@ -44,11 +44,16 @@ def _unit_normals(points: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, 
     return points[ok], normals[ok] / length[ok, None]
 
 
+def _origin_amid(points: np.ndarray) -> bool:
+    """Whether the origin lies inside the points' bounds: a world frame with its origin in the
+    scene, never a sensor's frame."""
+    return bool(np.all((points.min(axis=0) < 0) & (points.max(axis=0) > 0)))
+
+
 def camera_frame_viewpoint(points: np.ndarray, normals: np.ndarray, *, min_facing: float = 0.98) -> bool:
     """Whether the origin is the sensor: outside the points' bounds, in front of their normals."""
-    low, high = points.min(axis=0), points.max(axis=0)
-    if np.all((low < 0) & (high > 0)):
-        return False  # amid the points: a world frame with its origin in the scene
+    if _origin_amid(points):
+        return False
     towards = -points / np.maximum(np.linalg.norm(points, axis=1), 1e-9)[:, None]
     # A little slack: averaged normals at outlines and noisy ones may lean slightly away.
     return float(np.mean(np.einsum("ij,ij->i", normals, towards) > -0.05)) >= min_facing
@@ -240,8 +245,7 @@ def bare_viewpoint(
         return view_conflicts(points, np.where(towards[:, None], lines, -lines), centre, at, spacing)
 
     one_layer = _BARE_ONE_LAYER * len(points)
-    low, high = points.min(axis=0), points.max(axis=0)
-    if not np.all((low < 0) & (high > 0)) and cost(np.zeros(3)) <= one_layer:
+    if not _origin_amid(points) and cost(np.zeros(3)) <= one_layer:
         return np.zeros(3)
     radius = float(np.linalg.norm(points - centre, axis=1).max())
     far = 3.0 * radius
