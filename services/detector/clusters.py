@@ -14,27 +14,36 @@ and a batched, trimmed point-to-point ICP of the cluster onto the template (scen
 cluster is part of the model's surface, the model's unseen sides are not in the cluster) ranks
 them; the best few are refined and verified like the Hough generator's poses. Everything is
 batched over hypotheses: no per-point Python loops.
+
+A cluster is not always one object (:func:`segments`): a single view can cut a concave part in
+two (its near wall shades its floor), and parts a few millimetres apart join. So the generator
+also tries unions of clusters that lie close and the pieces of a cluster at a finer radius.
 """
 
 from __future__ import annotations
 
 import itertools
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
 from scipy.spatial import ConvexHull, cKDTree
 
+from telepick.objectdb.segment import euclidean_clusters
+
 from .grouping import apply_poses, kabsch
 
 __all__ = [
     "NearestGrid",
+    "Segment",
     "axis_rotations",
     "batched_icp",
     "facing_centres",
     "hull_points",
     "initial_poses",
     "rest_rotations",
+    "segments",
 ]
 
 
@@ -321,3 +330,91 @@ def batched_icp(
             score = score[order]
         poses, share = poses[order], share[order]
     return poses, share
+
+
+# A cluster splits into parts (not a sliver off one) when two of its pieces each hold this share.
+_PIECE_SHARE = 0.2
+
+
+@dataclass(frozen=True)
+class Segment:
+    """Working points the cluster generator tries one object on."""
+
+    members: np.ndarray  # indices into the scene's working points
+    extent: float  # their box's diagonal (a union's or piece's: its least over two boxes, see _extent)
+    labels: frozenset[int]  # the clusters an instance found on it is credited to (-1: none)
+    key: int  # seeds its samples
+
+
+def _extent(points: np.ndarray, *, turned: bool = False) -> float:
+    """Diagonal of the points' box in the scene's axes; ``turned``: the lesser of that and
+    their principal axes' box (a part turned 45 degrees about the vertical fills a larger box
+    in the scene's axes)."""
+    extent = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+    if turned:
+        centre, axes = principal_frame(points)
+        local = (points - centre) @ axes
+        extent = min(extent, float(np.linalg.norm(local.max(axis=0) - local.min(axis=0))))
+    return extent
+
+
+def segments(
+    points: np.ndarray, labels: np.ndarray, *, merge_gap_m: float, split_radius_m: float, min_points: int
+) -> list[Segment]:
+    """Each Euclidean cluster (``labels``, -1: none), then the segments a part lies on where
+    the clustering cut it wrongly:
+
+    - unions of clusters that come within ``merge_gap_m`` of each other (each cluster with
+      each such neighbour, and with all of them): a single view of a concave part, a channel
+      or a cup, sees its near wall apart from its far side, the floor between them shaded;
+    - the pieces a cluster falls into at ``split_radius_m`` (of ``min_points`` or more), when
+      two or more of them hold a fifth of its points each: parts a few millimetres apart join
+      at the cluster radius.
+
+    Which segment holds one object of a template is the caller's test (its extent)."""
+    out: list[Segment] = []
+    count = int(labels.max()) + 1 if len(labels) else 0
+    order = np.argsort(labels, kind="stable")
+    bounds = np.searchsorted(labels[order], np.arange(count + 1))
+    members = [order[bounds[label] : bounds[label + 1]] for label in range(count)]
+    for label, m in enumerate(members):
+        out.append(Segment(m, _extent(points[m]), frozenset({label}), label))
+    seen: set[frozenset[int]] = {frozenset({label}) for label in range(count)}
+
+    def add(group: frozenset[int], m: np.ndarray, credited: frozenset[int]) -> None:
+        if group not in seen and len(m) >= min_points:
+            seen.add(group)
+            out.append(Segment(m, _extent(points[m], turned=True), credited, count + len(out)))
+
+    if merge_gap_m > 0 and count > 1:
+        # Adjacent clusters, on one point per cell a third of the gap across (a cluster's
+        # nearest points to another are found to within that).
+        labelled = np.flatnonzero(labels >= 0)
+        cells = np.floor(points[labelled] / (merge_gap_m / 3)).astype(np.int64)
+        _, first = np.unique(cells, axis=0, return_index=True)
+        sample = labelled[first]
+        pairs = cKDTree(points[sample]).query_pairs(merge_gap_m, output_type="ndarray")
+        a, b = labels[sample[pairs[:, 0]]], labels[sample[pairs[:, 1]]]
+        apart = a != b
+        near = np.unique(np.c_[np.minimum(a, b)[apart], np.maximum(a, b)[apart]], axis=0)
+        neighbours: dict[int, set[int]] = {}
+        for x, y in near.tolist():
+            neighbours.setdefault(x, set()).add(y)
+            neighbours.setdefault(y, set()).add(x)
+            group = frozenset({x, y})
+            add(group, np.r_[members[x], members[y]], group)
+        for x in sorted(neighbours):
+            group = frozenset({x} | neighbours[x])
+            add(group, np.concatenate([members[i] for i in sorted(group)]), group)
+    if split_radius_m > 0:
+        for label, m in enumerate(members):
+            pieces = euclidean_clusters(points[m], distance_m=split_radius_m, min_points=min_points)
+            sizes = np.bincount(pieces[pieces >= 0]) if len(pieces) else np.zeros(0, np.int64)
+            large = np.flatnonzero(sizes >= _PIECE_SHARE * len(m))
+            if len(large) < 2:
+                continue  # no split into parts: at most a sliver broken off
+            for piece in large:
+                chosen = m[pieces == piece]
+                # A piece is named by its parent and first point (no union of clusters is).
+                add(frozenset({label, -2 - int(chosen[0])}), chosen, frozenset({label, -1}))
+    return out

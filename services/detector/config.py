@@ -168,6 +168,14 @@ class DetectionConfig(_Section):
     cluster_extent_factor: float = Field(
         default=1.3, gt=0, description="Clusters larger than this x the template's diameter hold several objects"
     )
+    cluster_merge_gap_m: float = Field(
+        default=0.03, ge=0,
+        description="Clusters this close are also tried as one object (a view cuts a concave part in two; 0: never)",
+    )
+    cluster_split_radius_m: float = Field(
+        default=0.006, ge=0,
+        description="A cluster's pieces at this radius are also tried as one object each (parts nearly touching; 0: never)",
+    )
     cluster_points: int = Field(default=150, ge=10, description="Cluster points the batched ICP uses")
     cluster_yaws: int = Field(default=12, ge=1, description="Yaws tried per resting face")
     cluster_facing_cell_m: float = Field(
@@ -203,6 +211,10 @@ class DetectionConfig(_Section):
     cluster_refine_points: int = Field(default=3000, ge=20, description="Cluster points the refinement uses")
     cluster_min_share: float = Field(
         default=0.4, ge=0, le=1, description="Least share of the cluster a coarse pose explains to be refined"
+    )
+    segment_min_share: float = Field(
+        default=0.9, ge=0, le=1,
+        description="The same for a union of clusters or a piece of one: it must be one object whole",
     )
     cluster_share_gap: float = Field(
         default=0.1, ge=0, le=1, description="Refined only within this of the best coarse pose's cluster share"

@@ -17,7 +17,8 @@ scene; ``Detector.detect`` then runs, for each template::
                      the template (scene -> model: the model's unseen sides pair with nothing);
                      a pose on a scene cluster that holds one object instead joins the second
                      generator's starts there (principal axes and resting faces, a batched ICP
-                     of the cluster, the best refined on the cluster alone)
+                     of the cluster, the best refined on the cluster alone; also on unions of
+                     close clusters and on a cluster's pieces, see clusters.segments)
     verification     enough of the model supported, tight fit, no scene points inside the model
     near-symmetries  each kept instance's poses turned by the template's near-symmetries (a
                      face flipped, a quarter turn: what a noisy view confuses) are refined and
@@ -50,7 +51,15 @@ from telepick.fusion.voxelize import voxel_keys
 from telepick.objectdb.segment import euclidean_clusters, fit_plane_ransac
 
 from .arrays import unique_ints, unique_sorted
-from .clusters import NearestGrid, batched_icp, hull_points, initial_poses, rest_rotations
+from .clusters import (
+    NearestGrid,
+    Segment,
+    batched_icp,
+    hull_points,
+    initial_poses,
+    rest_rotations,
+    segments,
+)
 from .config import DetectionConfig
 from .descriptors import (
     SHOT_COLOUR_LENGTH,
@@ -524,7 +533,8 @@ class Detector:
             for turn in template.alternatives:
                 # Refined on the instance's cluster alone: the box around a part in a packed
                 # scene also holds its neighbours, which pull the turned pose off.
-                turned = self._refine_on_cluster(scene, template, instance.scene_from_model @ turn, instance.cluster)
+                cluster = self._segments(scene)[instance.cluster]  # the first segments are the clusters
+                turned = self._refine_on_segment(scene, template, instance.scene_from_model @ turn, cluster)
                 other = self._verify(scene, template, turned)
                 if other is not None and other.cluster == instance.cluster and self._choice(other) > self._choice(best):
                     best = other
@@ -620,35 +630,43 @@ class Detector:
             found.append(best)
         return found
 
-    def _clusters(self, scene: PreparedScene) -> list[tuple[int, np.ndarray, float]]:
-        """(label, point indices, extent) of each scene cluster (computed once per scene)."""
+    def _segments(self, scene: PreparedScene) -> list[Segment]:
+        """What the cluster generator tries one object on (see :func:`.clusters.segments`):
+        the clusters first, by label, then unions of close ones and pieces of one (made once
+        per scene)."""
+        c = self.config
 
-        def make() -> list[tuple[int, np.ndarray, float]]:
-            labels = scene.labels
-            out = []
-            if labels is not None and len(labels):
-                order = np.argsort(labels, kind="stable")
-                bounds = np.searchsorted(labels[order], np.arange(labels.max() + 2))
-                for label in range(labels.max() + 1):
-                    members = order[bounds[label] : bounds[label + 1]]
-                    pts = scene.points[members]
-                    out.append((label, members, float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0)))))
-            return out
+        def make() -> list[Segment]:
+            return segments(
+                scene.points, scene.labels, merge_gap_m=c.cluster_merge_gap_m,
+                split_radius_m=c.cluster_split_radius_m, min_points=c.cluster_min_points,
+            )  # fmt: skip
 
-        return _once(scene.cache, "clusters", make)
+        return _once(scene.cache, "segments", make)
 
     def _cluster_instances(
         self, scene: PreparedScene, template: PreparedTemplate, starts: dict[int, list[np.ndarray]] | None = None
     ) -> list[Found]:
-        """The second generator: per cluster, poses from principal axes and resting faces (and
-        ``starts``: more poses by cluster label), ranked by a batched ICP of the cluster onto
-        the template, the best refined and verified."""
+        """The second generator: per segment (a cluster, or clusters joined or split), poses
+        from principal axes and resting faces (and ``starts``: more poses by cluster label),
+        ranked by a batched ICP of the segment onto the template, the best refined and
+        verified."""
         c = self.config
         rng = np.random.default_rng(0)
         found: list[Found] = []
-        for label, members, extent in self._clusters(scene):
-            if extent > c.cluster_extent_factor * template.diameter_m or len(members) < c.min_inliers // 2:
+        every = self._segments(scene)
+        covered: dict[int, float] = {}  # cluster -> the share of it this template's best instance explains
+        largest = c.cluster_extent_factor * template.diameter_m
+        for segment in every:
+            members = segment.members
+            if segment.extent > largest or len(members) < c.min_inliers // 2:
                 continue
+            if -1 in segment.labels and every[max(segment.labels)].extent <= largest:
+                continue  # a piece of a cluster that is tried whole
+            if len(segment.labels) > 1 and -1 not in segment.labels and any(
+                covered.get(label, 0.0) >= c.alternative_min_coverage for label in segment.labels
+            ):
+                continue  # a union with a cluster this template already explains: not cut wrongly
             pick = members if len(members) <= c.cluster_points else rng.choice(members, c.cluster_points, replace=False)
             cluster = scene.points[pick]
             facing, facing_normals = self._facing_points(template)
@@ -658,8 +676,9 @@ class Detector:
                 normals=facing_normals if c.cluster_facing_cell_m > 0 else None, viewpoint=scene.viewpoint,
                 facing_cell_m=c.cluster_facing_cell_m, facing=facing,
             )  # fmt: skip
-            if starts and label in starts:
-                poses = np.concatenate([poses, np.stack(starts[label])])
+            more = [pose for label in sorted(segment.labels) for pose in (starts or {}).get(label, [])]
+            if more:
+                poses = np.concatenate([poses, np.stack(more)])
             view = None
             if c.cluster_view_ranking and scene.viewpoint is not None:
                 view = functools.partial(self._view_support, scene, template)
@@ -669,21 +688,23 @@ class Detector:
                 view=view, view_from=c.cluster_view_iteration, view_gap=c.cluster_share_gap,
                 coarse=self._grid(template), coarse_from_m=c.cluster_grid_from_m,
             )  # fmt: skip
-            # The cluster lies on the model: a template that cannot explain most of it is not it.
-            # ... and only poses about as good as the best are worth refining.
-            good = share >= c.cluster_min_share
+            # The cluster lies on the model: a template that cannot explain most of it is not it
+            # (a union of clusters or a piece of one: nearly all, it must be one object whole),
+            # and only poses about as good as the best are worth refining.
+            good = share >= (c.cluster_min_share if len(segment.labels) == 1 else c.segment_min_share)
             if good.any():
                 good &= share >= share.max() - c.cluster_share_gap
             poses = poses[good]
             best: Found | None = None
             for pose in _distinct(poses, c.cluster_refine, template.diameter_m * 0.05):
-                instance = self._verify(scene, template, self._refine_on_cluster(scene, template, pose, label))
-                if instance is not None and instance.cluster == label and (
+                instance = self._verify(scene, template, self._refine_on_segment(scene, template, pose, segment))
+                if instance is not None and instance.cluster in segment.labels and (
                     best is None or self._choice(instance) > self._choice(best)
                 ):
                     best = instance
             if best is not None:
                 found.append(best)
+                covered[best.cluster] = max(covered.get(best.cluster, 0.0), best.coverage)
         return found
 
     def _choice(self, found: Found) -> float:
@@ -834,7 +855,7 @@ class Detector:
             owners = owners[owners >= 0]
             if len(owners):
                 owner = int(np.bincount(owners).argmax())
-                if self._clusters(scene)[owner][2] > self.config.cluster_extent_factor * template.diameter_m:
+                if self._segments(scene)[owner].extent > self.config.cluster_extent_factor * template.diameter_m:
                     owner = -1  # several objects: every peak on it may be one
         return fitness, owner
 
@@ -970,29 +991,28 @@ class Detector:
         result = self._icp.register(Cloud(crop), pyramid, initial=np.linalg.inv(pose))
         return np.linalg.inv(result.target_from_source)
 
-    def _refine_on_cluster(
-        self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray, label: int
+    def _refine_on_segment(
+        self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray, segment: Segment
     ) -> np.ndarray:
-        """Point-to-plane ICP (Open3D's) of the cluster's refinement-resolution points onto the
-        template (scene -> model: every cluster point lies on the model, not the reverse)."""
+        """Point-to-plane ICP (Open3D's) of the segment's refinement-resolution points onto the
+        template (scene -> model: every segment point lies on the model, not the reverse)."""
         import open3d as o3d
 
         c = self.config
 
-        def raw_labels() -> tuple[np.ndarray, np.ndarray]:
+        def raw_nearest() -> np.ndarray:
             _, nearest = scene.tree.query(
                 scene.raw.points, distance_upper_bound=c.voxel_m, workers=query_workers(len(scene.raw.points))
             )
-            labels = np.r_[scene.labels, -1][nearest]  # far from every working point: none
-            order = np.argsort(labels, kind="stable")
-            return order, np.searchsorted(labels[order], np.arange(-1, labels.max() + 2))
+            return nearest  # len(scene.points): far from every working point
 
-        order, bounds = _once(scene.cache, "raw_labels", raw_labels)
-        members = order[bounds[label + 1] : bounds[label + 2]]
+        inside = np.zeros(len(scene.points) + 1, dtype=bool)
+        inside[segment.members] = True
+        members = np.flatnonzero(inside[_once(scene.cache, "raw_nearest", raw_nearest)])
         if len(members) < 20:
             return pose
         if len(members) > c.cluster_refine_points:
-            members = np.random.default_rng(label).choice(members, c.cluster_refine_points, replace=False)
+            members = np.random.default_rng(segment.key).choice(members, c.cluster_refine_points, replace=False)
 
         def o3d_target() -> Any:
             target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(template.points))
@@ -1064,10 +1084,10 @@ class Detector:
             owners = owners[owners >= 0]
             if len(owners):
                 label = int(np.bincount(owners).argmax())
-                _, members, extent = self._clusters(scene)[label]
-                if extent <= c.cluster_extent_factor * template.diameter_m:
+                held = self._segments(scene)[label]  # the first segments are the clusters
+                if held.extent <= c.cluster_extent_factor * template.diameter_m:
                     # Share of the cluster's points on the posed template's surface.
-                    local = transform_points(np.linalg.inv(pose), scene.points[members])
+                    local = transform_points(np.linalg.inv(pose), scene.points[held.members])
                     d, _ = self._fine_tree(template).query(local, distance_upper_bound=c.explained_m, workers=1)
                     cluster, coverage = label, float(np.mean(d <= 1.5 * inlier_m))
                     explained = float(np.mean(np.clip(1.0 - d / c.explained_m, 0.0, 1.0)))

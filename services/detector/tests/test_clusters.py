@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
+import pytest
 
 from telepick.detector.clusters import axis_rotations
 from telepick.objectdb.segment import euclidean_clusters
@@ -165,3 +168,102 @@ def test_a_larger_part_sunk_into_the_table_does_not_take_a_smaller_ones_cluster(
     vertices, triangles = read_mesh(asset_path(catalogue["tless_obj_19"]))
     limit = 0.1 * float(np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0)))
     assert mssd(vertices, mine.scene_from_model, small.world_from_object, symmetries(vertices, triangles)) < limit
+
+
+def test_segments_join_close_clusters_and_split_nearly_touching_parts() -> None:
+    """Clusters 2 cm apart are also tried as one (a view cuts a concave part in two), clusters
+    farther apart are not; a cluster of two blobs 9 mm apart (joined at the 12 mm cluster
+    radius) is also tried as each blob, credited to its cluster or to none."""
+    from telepick.detector.clusters import segments
+
+    rng = np.random.default_rng(2)
+
+    def blob(centre: list[float], n: int = 300) -> np.ndarray:
+        return np.asarray(centre) + rng.uniform(-0.01, 0.01, (n, 3))
+
+    # A and B 2 cm apart, C far from both, D and E (one cluster) 9 mm apart.
+    points = np.vstack([blob([0, 0, 0]), blob([0.04, 0, 0]), blob([0.3, 0, 0]), blob([0, 0.3, 0]), blob([0.029, 0.3, 0])])
+    labels = euclidean_clusters(points, distance_m=0.012, min_points=40)
+    a, b, c, d = labels[0], labels[300], labels[600], labels[900]
+    assert len({a, b, c, d}) == 4 and labels[1200] == d
+    found = segments(points, labels, merge_gap_m=0.03, split_radius_m=0.006, min_points=40)
+    by_labels = {s.labels: s for s in found}
+    assert [s.key for s in found[:4]] == [0, 1, 2, 3]  # the clusters first, by label
+    union = by_labels[frozenset({a, b})]
+    assert np.array_equal(np.sort(union.members), np.flatnonzero((labels == a) | (labels == b)))
+    assert not any(c in s.labels and len(s.labels) > 1 for s in found)
+    pieces = [s for s in found if s.labels == frozenset({d, -1})]
+    assert sorted(len(s.members) for s in pieces) == [300, 300]
+    assert {tuple(np.unique(s.members // 300)) for s in pieces} == {(3,), (4,)}
+    assert union.extent < 0.075  # 6 cm by 2 cm by 2 cm: its box diagonal
+    alone = segments(points, labels, merge_gap_m=0.0, split_radius_m=0.0, min_points=40)
+    assert [s.labels for s in alone] == [frozenset({label}) for label in range(4)]
+
+
+def _ray_cast(scene: object, eye: np.ndarray, size: tuple[int, int] = (480, 360)) -> tuple[np.ndarray, np.ndarray]:
+    """Points and normals (towards the sensor) a pinhole sensor at ``eye`` sees of ``scene``."""
+    import open3d as o3d
+
+    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
+        fov_deg=50, center=[0, 0, 0.02], eye=eye.tolist(), up=[0, 0, 1], width_px=size[0], height_px=size[1]
+    )
+    hit = scene.cast_rays(rays)  # type: ignore[attr-defined]
+    t = hit["t_hit"].numpy().reshape(-1)
+    ok = np.isfinite(t)
+    r = rays.numpy().reshape(-1, 6)[ok]
+    points = r[:, :3] + r[:, 3:] * t[ok, None]
+    normals = hit["primitive_normals"].numpy().reshape(-1, 3)[ok]
+    normals *= np.where(np.einsum("ij,ij->i", eye - points, normals) < 0, -1.0, 1.0)[:, None]
+    return points, normals
+
+
+def test_a_channel_its_own_shadow_cuts_in_two_is_found_whole() -> None:
+    """A U channel on a table seen across its walls: the near wall shades the floor, so the
+    view holds it as two clusters (near wall; floor strip and far wall) 18 mm apart, neither
+    the whole part. Their union is tried as one object, and the part is found where it lies."""
+    o3d = pytest.importorskip("open3d")
+    from scipy.spatial import cKDTree
+
+    from telepick.detector.detector import Detector
+    from telepick.detector.surface import downsample
+
+    def channel() -> list:  # walls 18 x 50 x 30 mm either side of a 18 mm wide, 12 mm floor
+        parts = []
+        for x0, width, height in [(-0.027, 0.018, 0.03), (-0.009, 0.018, 0.012), (0.009, 0.018, 0.03)]:
+            box = o3d.geometry.TriangleMesh.create_box(width, 0.05, height)
+            parts.append(box.translate([x0, -0.025, 0.0]))
+        return parts
+
+    # The template: the part's outer surface as sensors all around see it (no inner faces).
+    alone = o3d.t.geometry.RaycastingScene()
+    for part in channel():
+        alone.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(part))
+    directions = [d for d in itertools.product((-1, 0, 1), repeat=3) if any(d)]
+    views = [_ray_cast(alone, 0.3 * np.asarray(d) / np.linalg.norm(d), (160, 120)) for d in directions]
+    model = downsample(np.vstack([p for p, _ in views]), 0.002, normals=np.vstack([n for _, n in views]))
+    # The scene: the channel turned 30 degrees about the vertical, on a table, one view.
+    yaw = np.radians(30.0)
+    truth = np.eye(4)
+    truth[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+    truth[:3, 3] = [0.02, -0.01, 0.0]
+    world = o3d.t.geometry.RaycastingScene()
+    table = o3d.geometry.TriangleMesh.create_box(0.6, 0.6, 0.01).translate([-0.3, -0.3, -0.01])
+    world.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(table))
+    for part in channel():
+        world.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(part.transform(truth)))
+    across = truth[:3, 0]  # the walls' normal
+    eye = 0.6 * np.cos(np.radians(50)) * across + [0.02, -0.01, 0.6 * np.sin(np.radians(50))]
+    points, normals = _ray_cast(world, eye)
+    points = points + np.random.default_rng(3).normal(0, 0.0008, points.shape)
+    detector = Detector()
+    scene = detector.prepare_scene(points, normals=normals)
+    template = detector.prepare_template("channel", model.points, normals=model.normals)
+    local = (scene.points - truth[:3, 3]) @ truth[:3, :3]
+    on_part = cKDTree(template.points).query(local)[0] < 0.004
+    held = np.bincount(scene.labels[on_part & (scene.labels >= 0)])
+    assert np.count_nonzero(held > 40) == 2  # the view cut it in two
+    found = detector.detect(scene, [template])
+    assert found
+    moved = model.points @ found[0].scene_from_model[:3, :3].T + found[0].scene_from_model[:3, 3]
+    true = model.points @ truth[:3, :3].T + truth[:3, 3]
+    assert cKDTree(true).query(moved)[0].mean() < 0.002  # ADI: the channel is symmetric
