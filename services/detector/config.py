@@ -67,8 +67,16 @@ class DetectionConfig(_Section):
     scene_spacing_m: float = Field(
         default=0.008, ge=0, description="Scene descriptors also on a uniform grid this fine (0: Harris-3D only)"
     )
+    scene_spacing_factor: float = Field(
+        default=0.26, ge=0,
+        description="... thinned to this x a template's descriptor support where that is coarser (a large template's support spans many grid points)",
+    )
     template_spacing_m: float = Field(
         default=0.0, ge=0, description="Template descriptors on a grid this fine (0: at every working point)"
+    )
+    template_spacing_factor: float = Field(
+        default=0.13, ge=0,
+        description="... or this x the descriptor support where that is coarser than the working voxel (a large part's descriptors as dense, in supports, as a 15 cm one's)",
     )
     # Descriptors.
     descriptor_radius_factor: float = Field(default=0.2, gt=0, description="SHOT support, x diameter")

@@ -250,8 +250,13 @@ class Detector:
         extent = cloud.points.max(axis=0) - cloud.points.min(axis=0)
         diameter = float(np.linalg.norm(extent))
         radius, frame_radius = self._radii(diameter)
-        # Descriptors everywhere (a scene keypoint then always has a template one close by).
-        keypoints = grid_subsample(cloud.points, c.template_spacing_m) if describe else np.zeros(0, np.int64)
+        # Descriptors everywhere (a scene keypoint then always has a template one close by):
+        # at every working point of a part up to 17 cm across (supports up to 3 cm), on a grid
+        # as fine relative to its support on a larger one (else its preparation would grow as
+        # its size to the 4th power: points and neighbours each as its square).
+        spacing = c.template_spacing_factor * radius
+        spacing = max(c.template_spacing_m, spacing if spacing > c.voxel_m else 0.0)
+        keypoints = grid_subsample(cloud.points, spacing) if describe else np.zeros(0, np.int64)
         lab = rgb_to_lab(cloud.colours) if (cloud.colours is not None and c.colour) else None
         if describe:
             descriptors, frames = self._shot(cloud.points, normals_, lab, tree, keypoints, radius, frame_radius)
@@ -798,14 +803,30 @@ class Detector:
         colour = can if colour is None else (colour and can)
         key = (round(radius_m, 6), round(frame_radius_m, 6))
         if colour or (key in scene.cache if from_colour is None else (from_colour and can)):
-            out = _once(scene.cache, key, lambda: self._shot(
-                scene.points, scene.normals, rgb_to_lab(scene.colours), scene.tree, scene.keypoints, radius_m,
-                frame_radius_m,
-            )[0])  # fmt: skip
+            out = _once(scene.cache, key, lambda: self._scene_shot(scene, True, radius_m, frame_radius_m))
             return out if colour or out.shape[1] == SHOT_LENGTH else shape_part(out)
-        return _once(scene.cache, ("shape", *key), lambda: self._shot(
-            scene.points, scene.normals, None, scene.tree, scene.keypoints, radius_m, frame_radius_m
-        )[0])  # fmt: skip
+        return _once(scene.cache, ("shape", *key), lambda: self._scene_shot(scene, False, radius_m, frame_radius_m))
+
+    def _scene_shot(self, scene: PreparedScene, colour: bool, radius_m: float, frame_radius_m: float) -> np.ndarray:
+        """Raw descriptors of the scene's keypoints at these supports: every Harris-3D one, the
+        grid's thinned to ``scene_spacing_factor`` x the support where that is coarser than
+        ``scene_spacing_m`` (a large template's support spans many grid points, and each costs
+        as its support's area). The rest are zero: they match nothing."""
+        c = self.config
+        spacing = c.scene_spacing_factor * radius_m
+        chosen = np.arange(len(scene.keypoints))
+        if spacing > c.scene_spacing_m:
+            grid = scene.keypoints[scene.harris :]
+            chosen = np.r_[np.arange(scene.harris), scene.harris + grid_subsample(scene.points[grid], spacing)]
+        lab = rgb_to_lab(scene.colours) if colour else None
+        made = self._shot(
+            scene.points, scene.normals, lab, scene.tree, scene.keypoints[chosen], radius_m, frame_radius_m
+        )[0]  # fmt: skip
+        if len(chosen) == len(scene.keypoints):
+            return made
+        out = np.zeros((len(scene.keypoints), made.shape[1]), dtype=made.dtype)
+        out[chosen] = made
+        return out
 
     def _colour(self, scene: PreparedScene, template: PreparedTemplate) -> bool:
         """Whether template and scene are compared as colour SHOT (both have colour)."""

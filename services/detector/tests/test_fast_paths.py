@@ -141,3 +141,39 @@ def test_shape_only_scene_descriptors_equal_the_shape_part_of_colour_ones() -> N
     assert alone.shape[1] == SHOT_LENGTH and not any(isinstance(k, tuple) and len(k) == 2 for k in scene.cache)
     both = detector.scene_descriptors(scene, 0.02, 0.02)
     assert np.allclose(shape_part(both), alone, atol=1e-6)
+
+
+def test_a_large_template_is_described_on_a_grid_and_still_found() -> None:
+    """A part up to 17 cm across has a descriptor at every working point; a 37 cm one has them
+    on a grid as fine relative to its 7 cm support (every point near one), the scene's grid
+    keypoints are thinned the same way for that support (the rest match nothing), and the
+    part is still found where it lies."""
+    detector = Detector()
+    box_points, box_normals = _box((0.08, 0.05, 0.03))
+    small = detector.prepare_template("small", box_points, normals=box_normals)
+    assert len(small.keypoints) == len(small.points)
+    points, normals = _box((0.3, 0.2, 0.1))
+    large = detector.prepare_template("large", points, normals=normals)
+    spacing = detector.config.template_spacing_factor * large.radius_m
+    assert large.radius_m == 0.07 and len(large.keypoints) < 0.5 * len(large.points)
+    assert cKDTree(large.keypoints).query(large.points)[0].max() < np.sqrt(3) * spacing
+    # The box lying on a table, turned and moved; its bottom face unseen.
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_euler("z", 40, degrees=True).as_matrix()
+    pose[:3, 3] = [0.05, -0.02, 0.05]
+    seen = points[:, 2] > -0.049
+    rng = np.random.default_rng(4)
+    table = np.c_[rng.uniform(-0.4, 0.4, (30000, 2)), np.zeros(30000)]
+    table = table[np.abs((table[:, :2] - pose[:2, 3]) @ pose[:2, :2]).max(axis=1) > 0.16]
+    scene_points = np.r_[points[seen] @ pose[:3, :3].T + pose[:3, 3], table]
+    scene_normals = np.r_[normals[seen] @ pose[:3, :3].T, np.tile([0.0, 0.0, 1.0], (len(table), 1))]
+    scene = detector.prepare_scene(scene_points, normals=scene_normals)
+    descriptors = detector.scene_descriptors(scene, large.radius_m, large.frame_radius_m)
+    described = np.linalg.norm(descriptors, axis=1) > 0
+    assert scene.harris > 0 and described[: scene.harris].all()
+    assert 0 < described[scene.harris :].mean() < 0.7
+    found = [f for f in detector.detect(scene, [large]) if f.name == "large"]
+    assert found
+    moved = large.points @ found[0].scene_from_model[:3, :3].T + found[0].scene_from_model[:3, 3]
+    true = large.points @ pose[:3, :3].T + pose[:3, 3]
+    assert cKDTree(true).query(moved)[0].mean() < 0.003  # ADI: the box is symmetric
