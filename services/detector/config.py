@@ -142,6 +142,10 @@ class DetectionConfig(_Section):
         default=0.008, gt=0,
         description="Cluster points this far from the posed model explain nothing (soft: 1 - d / this)",
     )
+    choice_rmse_power: float = Field(
+        default=2.0, ge=0,
+        description="... and (max_rmse_m / its RMSE) to this power (a near-symmetric twin fits a tenth of a mm or two worse)",
+    )
     choice_coverage_power: float = Field(
         default=4.0, ge=0,
         description="Among a cluster's explanations, the share of its points each explains counts to this power",
@@ -217,6 +221,9 @@ class DetectionConfig(_Section):
         default=[0.006, 0.003], min_length=1, description="Point-to-plane ICP (cluster onto template) stages"
     )
     cluster_refine_points: int = Field(default=3000, ge=20, description="Cluster points the refinement uses")
+    cluster_refine_early_points: int = Field(
+        default=3000, ge=20, description="... of which its stages before the last use this many"
+    )
     cluster_min_share: float = Field(
         default=0.4, ge=0, le=1, description="Least share of the cluster a coarse pose explains to be refined"
     )

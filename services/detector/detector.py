@@ -719,11 +719,14 @@ class Detector:
         object: a smaller template that leaves an end of it unexplained is not it, however well
         the scene supports its own visible surface) x, in a single view, that visible share
         (support alone favours the larger template, and the twin that predicts more surface
-        than was seen)."""
+        than was seen) x how tight its fit is, to ``choice_rmse_power`` (a twin turned half
+        a turn often has as much support, a tenth of a millimetre or two worse)."""
+        c = self.config
         seen = found.seen if found.viewed else 1.0
+        tight = (c.max_rmse_m / max(found.rmse_m, 1e-6)) ** c.choice_rmse_power
         if found.cluster < 0:
-            return found.score * seen
-        return found.score * found.explained * found.coverage**self.config.choice_coverage_power * seen
+            return found.score * seen * tight
+        return found.score * found.explained * found.coverage**c.choice_coverage_power * seen * tight
 
     def resolve(self, candidates: list[Found]) -> list[Found]:
         """Best first; drop an instance whose scene support a better one mostly claims.
@@ -1032,8 +1035,14 @@ class Detector:
         members = np.flatnonzero(inside[_once(scene.cache, "raw_nearest", raw_nearest)])
         if len(members) < 20:
             return pose
+        rng = np.random.default_rng(segment.key)
         if len(members) > c.cluster_refine_points:
-            members = np.random.default_rng(segment.key).choice(members, c.cluster_refine_points, replace=False)
+            members = rng.choice(members, c.cluster_refine_points, replace=False)
+        # The wider stages only bring the pose near (a sample of the points will do); the last
+        # one fits it on all of them.
+        few = members if len(members) <= c.cluster_refine_early_points else rng.choice(
+            members, c.cluster_refine_early_points, replace=False
+        )  # fmt: skip
 
         def o3d_target() -> Any:
             target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(template.points))
@@ -1041,11 +1050,14 @@ class Detector:
             return target
 
         target = _once(scene.cache, ("o3d_template", template.name, id(template)), o3d_target)
-        source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.raw.points[members]))
+        early = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.raw.points[few]))
+        last = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.raw.points[members]))
         reg = o3d.pipelines.registration
         model_from_scene = np.linalg.inv(pose)
+        stages = c.cluster_refine_distances_m
         with open3d_threads(c.open3d_threads):
-            for distance in c.cluster_refine_distances_m:
+            for i, distance in enumerate(stages):
+                source = last if i == len(stages) - 1 else early
                 result = reg.registration_icp(
                     source, target, distance, model_from_scene, reg.TransformationEstimationPointToPlane(),
                     reg.ICPConvergenceCriteria(max_iteration=c.cluster_refine_iterations),
