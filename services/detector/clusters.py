@@ -378,7 +378,7 @@ def segments(
     bounds = np.searchsorted(labels[order], np.arange(count + 1))
     members = [order[bounds[label] : bounds[label + 1]] for label in range(count)]
     for label, m in enumerate(members):
-        out.append(Segment(m, _extent(points[m]), frozenset({label}), label))
+        out.append(Segment(m, _extent(points[m], turned=True), frozenset({label}), label))
     seen: set[frozenset[int]] = {frozenset({label}) for label in range(count)}
 
     def add(group: frozenset[int], m: np.ndarray, credited: frozenset[int]) -> None:
