@@ -84,6 +84,10 @@ class DetectionConfig(_Section):
     radius_step_m: float = Field(default=0.01, gt=0, description="Radii are rounded to this (shared scene work)")
     min_radius_m: float = Field(default=0.02, gt=0)
     descriptor_max_neighbours: int = Field(default=0, ge=0, description="0: all in the radius")
+    support_spacing_factor: float = Field(
+        default=0.13, ge=0,
+        description="Supports sampled on a grid this x their radius where that is coarser than the working voxel (over 3 cm)",
+    )
     facing_cos: float | None = Field(
         default=0.0, ge=-1, le=1, description="Supports leave out normals turned further from the keypoint's (None: keep all)"
     )
@@ -222,7 +226,7 @@ class DetectionConfig(_Section):
     )
     cluster_refine_points: int = Field(default=3000, ge=20, description="Cluster points the refinement uses")
     cluster_refine_early_points: int = Field(
-        default=3000, ge=20, description="... of which its stages before the last use this many"
+        default=1000, ge=20, description="... of which its stages before the last use this many"
     )
     cluster_min_share: float = Field(
         default=0.4, ge=0, le=1, description="Least share of the cluster a coarse pose explains to be refined"

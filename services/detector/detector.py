@@ -776,12 +776,22 @@ class Detector:
         radius_m: float,
         frame_radius_m: float,
     ) -> tuple[np.ndarray, np.ndarray]:
+        """Descriptors at ``keypoints`` (indices into ``points``). A support over 3 cm is sampled
+        on a grid ``support_spacing_factor`` x its radius (as densely, in supports, as a 3 cm
+        one at the working voxel): its cost grows as its area otherwise, and a 25 cm part's
+        took seconds, for no steadier a histogram."""
         c = self.config
+        centres, centre_normals = points[keypoints], normals[keypoints]
+        centre_lab = None if lab is None else lab[keypoints]
+        spacing = c.support_spacing_factor * max(radius_m, frame_radius_m)
+        if spacing > c.voxel_m:
+            kept = grid_subsample(points, spacing)
+            points, normals, lab = points[kept], normals[kept], None if lab is None else lab[kept]
+            tree = cKDTree(points)
         return shot_descriptors(
-            points, normals, points[keypoints], radius_m=radius_m, lab=lab,
-            keypoint_lab=None if lab is None else lab[keypoints], tree=tree,
+            points, normals, centres, radius_m=radius_m, lab=lab, keypoint_lab=centre_lab, tree=tree,
             max_neighbours=c.descriptor_max_neighbours, frame_radius_m=frame_radius_m,
-            keypoint_normals=normals[keypoints], min_normal_cos=c.facing_cos,
+            keypoint_normals=centre_normals, min_normal_cos=c.facing_cos,
         )  # fmt: skip
 
     def scene_descriptors(

@@ -177,3 +177,30 @@ def test_a_large_template_is_described_on_a_grid_and_still_found() -> None:
     moved = large.points @ found[0].scene_from_model[:3, :3].T + found[0].scene_from_model[:3, 3]
     true = large.points @ pose[:3, :3].T + pose[:3, 3]
     assert cKDTree(true).query(moved)[0].mean() < 0.003  # ADI: the box is symmetric
+
+
+def test_a_large_support_sampled_on_a_grid_gives_nearly_the_same_descriptors() -> None:
+    """A 7 cm support sampled on a 9 mm grid (13% of its radius) instead of the 4 mm working
+    voxel: the descriptors, as matching compares them (independent of the frame's x axis, which
+    a box's faces leave undecided), stay as close to those over every point as those over a
+    random 70% of the points do (a few frames flip either way at the box's edges)."""
+    from telepick.detector.descriptors import azimuth_invariant
+
+    points, normals = _box((0.3, 0.2, 0.1))
+    keypoints = np.random.default_rng(5).choice(len(points), 200, replace=False)
+    every = Detector(DetectionConfig(support_spacing_factor=0.0))
+
+    def described(detector: Detector, kept: np.ndarray) -> np.ndarray:
+        at = np.searchsorted(kept, keypoints)
+        made = detector._shot(points[kept], normals[kept], None, cKDTree(points[kept]), at, 0.07, 0.07)[0]
+        return azimuth_invariant(made)
+
+    def close(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return np.einsum("ij,ij->i", a, b) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1) > 0.9
+
+    full = described(every, np.arange(len(points)))
+    sampled = described(Detector(), np.arange(len(points)))
+    mostly = np.union1d(np.flatnonzero(np.random.default_rng(9).random(len(points)) < 0.7), keypoints)
+    assert not np.allclose(sampled, full)
+    assert close(sampled, full).mean() >= close(described(every, mostly), full).mean() - 0.05
+    assert np.median(np.einsum("ij,ij->i", sampled, full)) > 0.98
