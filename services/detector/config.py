@@ -239,6 +239,10 @@ class DetectionConfig(_Section):
         default=0.1, ge=0, le=1, description="Refined only within this of the best coarse pose's cluster share"
     )
     cluster_refine_iterations: int = Field(default=20, ge=1, description="Iterations per stage")
+    cluster_refine_max_shift: float = Field(
+        default=0.15, gt=0,
+        description="A refinement moving the part's centre farther (x its diameter) slid along a face: the crop's LM-ICP refines it instead",
+    )
     viewpoint_refine: bool = Field(
         default=True,
         description="Single views: refine the normals' estimate of the sensor to the position that sees one depth layer",

@@ -6,7 +6,8 @@ scene; ``Detector.detect`` then runs, for each template::
 
     keypoints        Harris-3D plus a uniform grid in the scene; every working point of a template
     descriptors      SHOT / colour SHOT with supports sized to the template (x its diameter),
-                     leaving out surfaces facing away, made independent of the frame's x axis
+                     leaving out surfaces facing away, made independent of the frame's x axis;
+                     a large template's keypoints and supports sampled as a 17 cm one's are
     correspondences  the k nearest template descriptors of each scene descriptor within the
                      squared-distance threshold (0.45) and a ratio of the best
     Hough voting     each correspondence's oriented points, swept about the normal, vote for the
@@ -671,7 +672,9 @@ class Detector:
             if len(segment.labels) > 1 and -1 not in segment.labels and any(
                 covered.get(label, 0.0) >= c.alternative_min_coverage for label in segment.labels
             ):
-                continue  # a union with a cluster this template already explains: not cut wrongly
+                # A union with a cluster that this template already explains (as far as
+                # alternative_min_coverage asks of an instance): that cluster was no cut part.
+                continue
             pick = members if len(members) <= c.cluster_points else rng.choice(members, c.cluster_points, replace=False)
             cluster = scene.points[pick]
             facing, facing_normals = self._facing_points(template)
@@ -1073,7 +1076,14 @@ class Detector:
                     reg.ICPConvergenceCriteria(max_iteration=c.cluster_refine_iterations),
                 )  # fmt: skip
                 model_from_scene = np.asarray(result.transformation)
-        return np.linalg.inv(model_from_scene)
+        refined = np.linalg.inv(model_from_scene)
+        # Point-to-plane pairs on a flat part leave it free to slide along its face (a tilted
+        # plate slid 4 cm): a refinement that carries the part's centre that far is not one,
+        # and the crop's LM-ICP (damped steps, coarse to fine: it held that plate) refines it.
+        shift = np.linalg.norm((refined[:3, :3] - pose[:3, :3]) @ template.reference + refined[:3, 3] - pose[:3, 3])
+        if shift > c.cluster_refine_max_shift * template.diameter_m:
+            return self._refine(scene, template, pose)
+        return refined
 
     def _verify(self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray) -> Found | None:
         """The instance if the refined pose is well supported and contradicts nothing."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -267,3 +268,51 @@ def test_a_channel_its_own_shadow_cuts_in_two_is_found_whole() -> None:
     moved = model.points @ found[0].scene_from_model[:3, :3].T + found[0].scene_from_model[:3, 3]
     true = model.points @ truth[:3, :3].T + truth[:3, 3]
     assert cKDTree(true).query(moved)[0].mean() < 0.002  # ADI: the channel is symmetric
+
+
+def test_a_tilted_thin_plate_does_not_slide_off_in_its_refinement(shared_data: Path) -> None:
+    """A 44 x 66 x 2.7 mm plate with holes, leaning on the table, one noisy view. The point-to-
+    plane refinement on its cluster slid it 4 cm along its face (nothing was found: measured
+    with ``cluster_refine_max_shift`` 10); a refinement that carries the part's centre that
+    far is replaced by the crop's LM-ICP, and the plate is found where it lies."""
+    o3d = pytest.importorskip("open3d")
+    from scipy.spatial import cKDTree
+
+    from telepick.detector.detector import Detector
+    from telepick.objectdb.files import sample_surface
+    from telepick.robot.assets import read_mesh
+
+    vertices, triangles = read_mesh(shared_data / "object_meshes" / "trimesh_models" / "plate_holes.STL")
+    vertices = (vertices - (vertices.min(axis=0) + vertices.max(axis=0)) / 2) * 0.000216  # inches -> 44 mm
+    pose = np.eye(4)
+    rotation = [[-0.8994, -0.1438, 0.4128], [-0.4162, -0.0067, -0.9092], [0.1335, -0.9896, -0.0539]]
+    u, _, w = np.linalg.svd(rotation)
+    pose[:3, :3] = u @ w
+    pose[:3, 3] = [-0.0511, -0.0851, -(vertices @ pose[:3, :3].T)[:, 2].min()]
+    world = o3d.t.geometry.RaycastingScene()
+    table = o3d.geometry.TriangleMesh.create_box(0.6, 0.6, 0.01).translate([-0.3, -0.3, -0.01])
+    world.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(table))
+    placed = (vertices @ pose[:3, :3].T + pose[:3, 3]).astype(np.float32)
+    world.add_triangles(o3d.core.Tensor(placed), o3d.core.Tensor(triangles.astype(np.uint32)))
+    eye = np.array([0.4115, -0.2511, 0.5745])
+    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
+        fov_deg=58, center=[0, 0, 0], eye=eye.tolist(), up=[0, 0, 1], width_px=640, height_px=480
+    )
+    hit = world.cast_rays(rays)
+    t = hit["t_hit"].numpy().reshape(-1)
+    ok = np.isfinite(t)
+    r = rays.numpy().reshape(-1, 6)[ok]
+    t = t[ok] + np.random.default_rng(2).normal(0, 0.001 + 0.0015 * t[ok] ** 2)  # a depth sensor's noise
+    points = r[:, :3] + r[:, 3:] * t[:, None]
+    normals = hit["primitive_normals"].numpy().reshape(-1, 3)[ok]
+    normals *= np.where(np.einsum("ij,ij->i", eye - points, normals) < 0, -1.0, 1.0)[:, None]
+    keep = (np.abs(points[:, :2]) < 0.28).all(axis=1) & (points[:, 2] > -0.005)
+    detector = Detector()
+    scene = detector.prepare_scene(points[keep], normals=normals[keep])
+    model_points, model_normals, _ = sample_surface(vertices, triangles, count=20000, seed=1)
+    template = detector.prepare_template("plate", model_points, normals=model_normals)
+    found = detector.detect(scene, [template])
+    assert found
+    true = cKDTree(template.points @ pose[:3, :3].T + pose[:3, 3])
+    moved = template.points @ found[0].scene_from_model[:3, :3].T + found[0].scene_from_model[:3, 3]
+    assert true.query(moved)[0].mean() < 0.003  # ADI under 3 mm (of a 79 mm part)
