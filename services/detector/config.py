@@ -76,7 +76,7 @@ class DetectionConfig(_Section):
     )
     template_spacing_factor: float = Field(
         default=0.13, ge=0,
-        description="... or this x the descriptor support where that is coarser than the working voxel (a large part's descriptors as dense, in supports, as a 15 cm one's)",
+        description="... or this x the descriptor support where that is coarser than the working voxel (a large part's descriptors as dense, in supports, as a 17 cm one's)",
     )
     # Descriptors.
     descriptor_radius_factor: float = Field(default=0.2, gt=0, description="SHOT support, x diameter")
@@ -146,13 +146,13 @@ class DetectionConfig(_Section):
         default=0.008, gt=0,
         description="Cluster points this far from the posed model explain nothing (soft: 1 - d / this)",
     )
-    choice_rmse_power: float = Field(
-        default=2.0, ge=0,
-        description="... and (max_rmse_m / its RMSE) to this power (a near-symmetric twin fits a tenth of a mm or two worse)",
-    )
     choice_coverage_power: float = Field(
         default=4.0, ge=0,
         description="Among a cluster's explanations, the share of its points each explains counts to this power",
+    )
+    choice_rmse_power: float = Field(
+        default=2.0, ge=0,
+        description="Among explanations of the same points, how tight each fit is (max_rmse_m / its RMSE) counts to this power (a near-symmetric twin fits a tenth of a mm or two worse)",
     )
     alternative_factor: float = Field(
         default=0.05, ge=0,
