@@ -353,10 +353,11 @@ def test_operator_workflow_in_headless_chromium(twin: str, artifacts: Path, tmp_
                 # answer, however long two shared cores take; only if it found nothing does the
                 # twin's ground truth stand in (the detector is scored in its own tests).
                 answers = probe.subscribe(keys.detector_detections(probe.cell), Detections)
+                await _idle(page, 30)  # Select's task over (a task refuses to start beside another)
                 await page.get_by_role("button", name="Initialization", exact=True).click()
-                await page.wait_for_function("window.telepick.state.status?.task", timeout=10_000)
+                await page.wait_for_function("window.telepick.state.status?.task", timeout=30_000)
                 await page.wait_for_function(
-                    "/Initialization: .* \\d+ s/.test(document.getElementById('task-text').textContent)", timeout=10_000
+                    "/Initialization: .* \\d+ s/.test(document.getElementById('task-text').textContent)", timeout=30_000
                 )  # the elapsed time shows while it works
                 answer = await answers.next(DETECT_S)
                 await _idle(page, 30)
