@@ -379,12 +379,9 @@ def segments(
     members = [order[bounds[label] : bounds[label + 1]] for label in range(count)]
     for label, m in enumerate(members):
         out.append(Segment(m, _extent(points[m], turned=True), frozenset({label}), label))
-    seen: set[frozenset[int]] = {frozenset({label}) for label in range(count)}
 
-    def add(group: frozenset[int], m: np.ndarray, credited: frozenset[int]) -> None:
-        if group not in seen and len(m) >= min_points:
-            seen.add(group)
-            out.append(Segment(m, _extent(points[m], turned=True), credited, count + len(out)))
+    def add(m: np.ndarray, credited: frozenset[int]) -> None:
+        out.append(Segment(m, _extent(points[m], turned=True), credited, count + len(out)))
 
     if merge_gap_m > 0 and count > 1:
         # Adjacent clusters, on one point per cell a third of the gap across (a cluster's
@@ -401,11 +398,13 @@ def segments(
         for x, y in near.tolist():
             neighbours.setdefault(x, set()).add(y)
             neighbours.setdefault(y, set()).add(x)
-            group = frozenset({x, y})
-            add(group, np.r_[members[x], members[y]], group)
+            add(np.r_[members[x], members[y]], frozenset({x, y}))
+        stars: set[frozenset[int]] = set()
         for x in sorted(neighbours):
             group = frozenset({x} | neighbours[x])
-            add(group, np.concatenate([members[i] for i in sorted(group)]), group)
+            if len(group) > 2 and group not in stars:  # (one neighbour: that pair is in already)
+                stars.add(group)
+                add(np.concatenate([members[i] for i in sorted(group)]), group)
     if split_radius_m > 0:
         for label, m in enumerate(members):
             pieces = euclidean_clusters(points[m], distance_m=split_radius_m, min_points=min_points)
@@ -414,7 +413,5 @@ def segments(
             if len(large) < 2:
                 continue  # no split into parts: at most a sliver broken off
             for piece in large:
-                chosen = m[pieces == piece]
-                # A piece is named by its parent and first point (no union of clusters is).
-                add(frozenset({label, -2 - int(chosen[0])}), chosen, frozenset({label, -1}))
+                add(m[pieces == piece], frozenset({label, -1}))
     return out

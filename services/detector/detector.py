@@ -114,6 +114,13 @@ def _once(cache: dict, key: Hashable, make: Callable[[], _T]) -> _T:
         return cache[key]
 
 
+def _coarser(factor: float, radius_m: float, finest_m: float) -> float:
+    """``factor`` x a support's radius where that is coarser than ``finest_m``, else 0: the
+    grid a large template's sampling is thinned to (a small one's is left as it is)."""
+    spacing = factor * radius_m
+    return spacing if spacing > finest_m else 0.0
+
+
 def grid_subsample(points: np.ndarray, spacing_m: float) -> np.ndarray:
     """Indices of one point per occupied cell of a ``spacing_m`` grid (the first one); cells
     named by fusion's voxel keys."""
@@ -255,8 +262,7 @@ class Detector:
         # at every working point of a part up to 17 cm across (supports up to 3 cm), on a grid
         # as fine relative to its support on a larger one (else its preparation would grow as
         # its size to the 4th power: points and neighbours each as its square).
-        spacing = c.template_spacing_factor * radius
-        spacing = max(c.template_spacing_m, spacing if spacing > c.voxel_m else 0.0)
+        spacing = max(c.template_spacing_m, _coarser(c.template_spacing_factor, radius, c.voxel_m))
         keypoints = grid_subsample(cloud.points, spacing) if describe else np.zeros(0, np.int64)
         lab = rgb_to_lab(cloud.colours) if (cloud.colours is not None and c.colour) else None
         if describe:
@@ -536,10 +542,10 @@ class Detector:
             if instance.cluster < 0 or instance.coverage < c.alternative_min_coverage:
                 out.append(best)  # not this template's cluster (or not one object's): no better twin
                 continue
+            # Refined on the instance's cluster alone: the box around a part in a packed scene
+            # also holds its neighbours, which pull the turned pose off.
+            cluster = self._segments(scene)[instance.cluster]  # the first segments are the clusters
             for turn in template.alternatives:
-                # Refined on the instance's cluster alone: the box around a part in a packed
-                # scene also holds its neighbours, which pull the turned pose off.
-                cluster = self._segments(scene)[instance.cluster]  # the first segments are the clusters
                 turned = self._refine_on_segment(scene, template, instance.scene_from_model @ turn, cluster)
                 other = self._verify(scene, template, turned)
                 if other is not None and other.cluster == instance.cluster and self._choice(other) > self._choice(best):
@@ -786,8 +792,8 @@ class Detector:
         c = self.config
         centres, centre_normals = points[keypoints], normals[keypoints]
         centre_lab = None if lab is None else lab[keypoints]
-        spacing = c.support_spacing_factor * max(radius_m, frame_radius_m)
-        if spacing > c.voxel_m:
+        spacing = _coarser(c.support_spacing_factor, max(radius_m, frame_radius_m), c.voxel_m)
+        if spacing:
             kept = grid_subsample(points, spacing)
             points, normals, lab = points[kept], normals[kept], None if lab is None else lab[kept]
             tree = cKDTree(points)
@@ -829,9 +835,9 @@ class Detector:
         ``scene_spacing_m`` (a large template's support spans many grid points, and each costs
         as its support's area). The rest are zero: they match nothing."""
         c = self.config
-        spacing = c.scene_spacing_factor * radius_m
+        spacing = _coarser(c.scene_spacing_factor, radius_m, c.scene_spacing_m)
         chosen = np.arange(len(scene.keypoints))
-        if spacing > c.scene_spacing_m:
+        if spacing:
             grid = scene.keypoints[scene.harris :]
             chosen = np.r_[np.arange(scene.harris), scene.harris + grid_subsample(scene.points[grid], spacing)]
         lab = rgb_to_lab(scene.colours) if colour else None
