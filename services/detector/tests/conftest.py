@@ -30,3 +30,39 @@ def _box_surface(size: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]
 def box_surface() -> Callable[[np.ndarray, float], tuple[np.ndarray, np.ndarray]]:
     """``box_surface(size, step)``: points and outward normals on a centred box's faces."""
     return _box_surface
+
+
+def _ray_cast(
+    world: object,
+    eye: np.ndarray,
+    *,
+    fov_deg: float = 58.0,
+    center: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    size: tuple[int, int] = (640, 480),
+    noise: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """What a pinhole sensor at ``eye``, looking at ``center``, sees of an Open3D
+    ``RaycastingScene``: the hit points (each range plus ``noise(ranges)`` when given, a depth
+    sensor's error along its ray) and the hit faces' normals turned towards the sensor."""
+    import open3d as o3d
+
+    eye = np.asarray(eye, dtype=float)
+    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
+        fov_deg=fov_deg, center=list(center), eye=eye.tolist(), up=[0, 0, 1], width_px=size[0], height_px=size[1]
+    )
+    hit = world.cast_rays(rays)  # type: ignore[attr-defined]
+    t = hit["t_hit"].numpy().reshape(-1)
+    ok = np.isfinite(t)
+    r = rays.numpy().reshape(-1, 6)[ok]
+    t = t[ok] if noise is None else t[ok] + noise(t[ok])
+    points = r[:, :3] + r[:, 3:] * t[:, None]
+    normals = hit["primitive_normals"].numpy().reshape(-1, 3)[ok]
+    normals *= np.where(np.einsum("ij,ij->i", eye - points, normals) < 0, -1.0, 1.0)[:, None]
+    return points, normals
+
+
+@pytest.fixture
+def ray_cast() -> Callable[..., tuple[np.ndarray, np.ndarray]]:
+    """``ray_cast(world, eye, fov_deg=, center=, size=, noise=)``: a pinhole sensor's view of an
+    Open3D ray-casting scene (points, normals towards the sensor)."""
+    return _ray_cast

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -201,24 +202,7 @@ def test_segments_join_close_clusters_and_split_nearly_touching_parts() -> None:
     assert [s.labels for s in alone] == [frozenset({label}) for label in range(4)]
 
 
-def _ray_cast(scene: object, eye: np.ndarray, size: tuple[int, int] = (480, 360)) -> tuple[np.ndarray, np.ndarray]:
-    """Points and normals (towards the sensor) a pinhole sensor at ``eye`` sees of ``scene``."""
-    import open3d as o3d
-
-    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
-        fov_deg=50, center=[0, 0, 0.02], eye=eye.tolist(), up=[0, 0, 1], width_px=size[0], height_px=size[1]
-    )
-    hit = scene.cast_rays(rays)  # type: ignore[attr-defined]
-    t = hit["t_hit"].numpy().reshape(-1)
-    ok = np.isfinite(t)
-    r = rays.numpy().reshape(-1, 6)[ok]
-    points = r[:, :3] + r[:, 3:] * t[ok, None]
-    normals = hit["primitive_normals"].numpy().reshape(-1, 3)[ok]
-    normals *= np.where(np.einsum("ij,ij->i", eye - points, normals) < 0, -1.0, 1.0)[:, None]
-    return points, normals
-
-
-def test_a_channel_its_own_shadow_cuts_in_two_is_found_whole() -> None:
+def test_a_channel_its_own_shadow_cuts_in_two_is_found_whole(ray_cast: Callable) -> None:
     """A U channel on a table seen across its walls: the near wall shades the floor, so the
     view holds it as two clusters (near wall; floor strip and far wall) 18 mm apart, neither
     the whole part. Their union is tried as one object, and the part is found where it lies."""
@@ -240,7 +224,10 @@ def test_a_channel_its_own_shadow_cuts_in_two_is_found_whole() -> None:
     for part in channel():
         alone.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(part))
     directions = [d for d in itertools.product((-1, 0, 1), repeat=3) if any(d)]
-    views = [_ray_cast(alone, 0.3 * np.asarray(d) / np.linalg.norm(d), (160, 120)) for d in directions]
+    views = [
+        ray_cast(alone, 0.3 * np.asarray(d) / np.linalg.norm(d), fov_deg=50, center=(0, 0, 0.02), size=(160, 120))
+        for d in directions
+    ]
     model = downsample(np.vstack([p for p, _ in views]), 0.002, normals=np.vstack([n for _, n in views]))
     # The scene: the channel turned 30 degrees about the vertical, on a table, one view.
     yaw = np.radians(30.0)
@@ -254,7 +241,7 @@ def test_a_channel_its_own_shadow_cuts_in_two_is_found_whole() -> None:
         world.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(part.transform(truth)))
     across = truth[:3, 0]  # the walls' normal
     eye = 0.6 * np.cos(np.radians(50)) * across + [0.02, -0.01, 0.6 * np.sin(np.radians(50))]
-    points, normals = _ray_cast(world, eye)
+    points, normals = ray_cast(world, eye, fov_deg=50, center=(0, 0, 0.02), size=(480, 360))
     points = points + np.random.default_rng(3).normal(0, 0.0008, points.shape)
     detector = Detector()
     scene = detector.prepare_scene(points, normals=normals)
@@ -270,7 +257,7 @@ def test_a_channel_its_own_shadow_cuts_in_two_is_found_whole() -> None:
     assert cKDTree(true).query(moved)[0].mean() < 0.002  # ADI: the channel is symmetric
 
 
-def test_a_tilted_thin_plate_does_not_slide_off_in_its_refinement(shared_data: Path) -> None:
+def test_a_tilted_thin_plate_does_not_slide_off_in_its_refinement(shared_data: Path, ray_cast: Callable) -> None:
     """A 44 x 66 x 2.7 mm plate with holes, leaning on the table, one noisy view. The point-to-
     plane refinement on its cluster slid it 4 cm along its face (nothing was found: measured
     with ``cluster_refine_max_shift`` 10); a refinement that carries the part's centre that
@@ -295,17 +282,9 @@ def test_a_tilted_thin_plate_does_not_slide_off_in_its_refinement(shared_data: P
     placed = (vertices @ pose[:3, :3].T + pose[:3, 3]).astype(np.float32)
     world.add_triangles(o3d.core.Tensor(placed), o3d.core.Tensor(triangles.astype(np.uint32)))
     eye = np.array([0.4115, -0.2511, 0.5745])
-    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
-        fov_deg=58, center=[0, 0, 0], eye=eye.tolist(), up=[0, 0, 1], width_px=640, height_px=480
-    )
-    hit = world.cast_rays(rays)
-    t = hit["t_hit"].numpy().reshape(-1)
-    ok = np.isfinite(t)
-    r = rays.numpy().reshape(-1, 6)[ok]
-    t = t[ok] + np.random.default_rng(2).normal(0, 0.001 + 0.0015 * t[ok] ** 2)  # a depth sensor's noise
-    points = r[:, :3] + r[:, 3:] * t[:, None]
-    normals = hit["primitive_normals"].numpy().reshape(-1, 3)[ok]
-    normals *= np.where(np.einsum("ij,ij->i", eye - points, normals) < 0, -1.0, 1.0)[:, None]
+    rng = np.random.default_rng(2)
+    # A depth sensor's noise along each ray, growing with range.
+    points, normals = ray_cast(world, eye, noise=lambda t: rng.normal(0, 0.001 + 0.0015 * t**2))
     keep = (np.abs(points[:, :2]) < 0.28).all(axis=1) & (points[:, 2] > -0.005)
     detector = Detector()
     scene = detector.prepare_scene(points[keep], normals=normals[keep])

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import pytest
 
@@ -9,7 +11,7 @@ from telepick.detector.surface import downsample
 from telepick.detector.viewpoint import bare_viewpoint, lp_viewpoint, single_viewpoint
 
 
-def _ray_cast_view(eye: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def _ray_cast_view(ray_cast: Callable, eye: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """A table with boxes on it seen by a pinhole sensor at ``eye``, points in the world frame,
     exact face normals towards the sensor (flat faces: the LP alone lands near the objects)."""
     o3d = pytest.importorskip("open3d")
@@ -23,17 +25,7 @@ def _ray_cast_view(eye: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarra
         box.rotate(o3d.geometry.get_rotation_matrix_from_xyz([0.0, 0.0, yaw]), center=[0.0, 0.0, 0.0])
         box.translate([x, y, 0.0])
         scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(box))
-    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
-        fov_deg=58, center=[0, 0, 0], eye=eye.tolist(), up=[0, 0, 1], width_px=320, height_px=240
-    )
-    hit = scene.cast_rays(rays)
-    t = hit["t_hit"].numpy().reshape(-1)
-    ok = np.isfinite(t)
-    r = rays.numpy().reshape(-1, 6)[ok]
-    d = t[ok] + rng.normal(0, 0.001, np.count_nonzero(ok))
-    points = r[:, :3] + r[:, 3:] * d[:, None]
-    normals = hit["primitive_normals"].numpy().reshape(-1, 3)[ok]
-    normals *= np.where(np.einsum("ij,ij->i", eye - points, normals) < 0, -1.0, 1.0)[:, None]
+    points, normals = ray_cast(scene, eye, size=(320, 240), noise=lambda t: rng.normal(0, 0.001, len(t)))
     cloud = downsample(points, 0.004, normals=normals)
     return cloud.points, cloud.normals
 
@@ -59,11 +51,11 @@ def test_camera_frame_cloud_is_seen_from_the_origin() -> None:
     assert estimate is None or np.linalg.norm(estimate) > 0.05
 
 
-def test_world_frame_view_is_refined_towards_the_sensor() -> None:
+def test_world_frame_view_is_refined_towards_the_sensor(ray_cast: Callable) -> None:
     rng = np.random.default_rng(0)
     az, el = 2.5, np.radians(50)
     eye = 0.75 * np.array([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
-    points, normals = _ray_cast_view(eye, rng)
+    points, normals = _ray_cast_view(ray_cast, eye, rng)
     centre = points.mean(axis=0)
     tip = lp_viewpoint(points, normals / np.linalg.norm(normals, axis=1)[:, None])
     estimate = single_viewpoint(points, normals, 4000)
@@ -80,11 +72,11 @@ def _scrambled(normals: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return lines * rng.choice([-1.0, 1.0], len(lines))[:, None]
 
 
-def test_bare_points_are_seen_from_near_the_sensor() -> None:
+def test_bare_points_are_seen_from_near_the_sensor(ray_cast: Callable) -> None:
     rng = np.random.default_rng(1)
     az, el = -1.0, np.radians(45)
     eye = 0.75 * np.array([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
-    points, normals = _ray_cast_view(eye, rng)
+    points, normals = _ray_cast_view(ray_cast, eye, rng)
     lines = _scrambled(normals, rng)
     centre = points.mean(axis=0)
     estimate = bare_viewpoint(points, lines, up=np.array([0.0, 0.0, 1.0]))
@@ -100,25 +92,25 @@ def test_bare_points_are_seen_from_near_the_sensor() -> None:
     assert np.allclose(bare_viewpoint(in_sensor, lines @ sensor_from_world.T), 0.0)
 
 
-def test_bare_fused_scan_has_no_one_sensor() -> None:
+def test_bare_fused_scan_has_no_one_sensor(ray_cast: Callable) -> None:
     """Views from four sides merged: no position sees them as one depth layer."""
     rng = np.random.default_rng(2)
     views = []
     for az in (0.3, 0.3 + np.pi / 2, 0.3 + np.pi, 0.3 + 1.5 * np.pi):
         eye = 0.75 * np.array([np.cos(az) * np.cos(0.8), np.sin(az) * np.cos(0.8), np.sin(0.8)])
-        views.append(_ray_cast_view(eye, rng))
+        views.append(_ray_cast_view(ray_cast, eye, rng))
     fused = downsample(np.concatenate([v[0] for v in views]), 0.004, normals=np.concatenate([v[1] for v in views]))
     assert bare_viewpoint(fused.points, _scrambled(fused.normals, rng), up=np.array([0.0, 0.0, 1.0])) is None
 
 
-def test_a_scene_of_bare_points_is_prepared_as_seen_from_its_sensor() -> None:
+def test_a_scene_of_bare_points_is_prepared_as_seen_from_its_sensor(ray_cast: Callable) -> None:
     """No normals in the file: the prepared scene still has its sensor, and normals facing it."""
     from telepick.detector.detector import Detector
 
     rng = np.random.default_rng(4)
     az, el = 0.7, np.radians(50)
     eye = 0.75 * np.array([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
-    points, _ = _ray_cast_view(eye, rng)
+    points, _ = _ray_cast_view(ray_cast, eye, rng)
     scene = Detector().prepare_scene(points)
     assert scene.oriented and scene.viewpoint is not None
     # The direction is what visibility needs most; the range is the loose part of the estimate.
