@@ -50,6 +50,18 @@ class DetectionConfig(_Section):
     remove_plane: bool = Field(default=True, description="Drop the scene's largest plane (the table) first")
     plane_distance_m: float = Field(default=0.005, gt=0, description="Plane inlier distance")
     min_plane_fraction: float = Field(default=0.2, ge=0, le=1, description="Smaller planes are kept")
+    support_min_over: float = Field(
+        default=0.8, ge=0, le=1,
+        description="The first plane is a support only when this share of what stands beyond its band lies over "
+        "the outline of its points (each scene on a table here: 1.0; a part's face in a scene with no table: "
+        "0.1-0.7) ...",
+    )
+    support_max_below: float = Field(
+        default=0.05, ge=0,
+        description="... and what lies beyond the band on its other side, over that outline, is at most this "
+        "ratio of what stands on it (on a table: 0; faces that line up across floating parts: 0.06-4); "
+        "else no plane is removed",
+    )
     plane_sample: int = Field(default=8000, ge=0, description="Plane candidates scored on this many points (0: all)")
     max_planes: int = Field(default=3, ge=1, description="Support planes removed (later ones parallel to the first)")
     later_plane_fraction: float = Field(default=0.02, ge=0, le=1, description="Of the scene, for planes after the first")

@@ -41,7 +41,7 @@ from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
 import numpy as np
-from scipy.spatial import cKDTree
+from scipy.spatial import Delaunay, QhullError, cKDTree
 
 from telepick.errors import InputError
 from telepick.fusion.cloud import Cloud, transform_points
@@ -375,6 +375,11 @@ class Detector:
                         above = np.count_nonzero(signed > c.plane_distance_m)
                     if below > above:
                         plane, signed = -plane, -signed
+                    over, under = _over_outline(
+                        cloud.points[inliers], plane, cloud.points[signed > far], cloud.points[signed < -far]
+                    )
+                    if over.sum() < c.support_min_over * len(over) or under.sum() > c.support_max_below * over.sum():
+                        break  # no table: a part's face (or faces lined up across parts), parts all round
                     first = plane
                     first_area = _area_cells(cloud.points[inliers], first, c.plane_cell_m)
                     keep = signed > c.plane_distance_m
@@ -1233,6 +1238,19 @@ def noise_exponent(points: np.ndarray, residuals: np.ndarray, viewpoint: np.ndar
         return 0.0
     slope = np.polyfit(np.log(r), np.log(sigma), 1)[0]
     return float(np.clip(slope, 0.0, 3.0))
+
+
+def _over_outline(support: np.ndarray, plane: np.ndarray, *point_sets: np.ndarray, sample: int = 3000) -> list[np.ndarray]:
+    """For each set of points, which project inside the outline (convex hull) of ``support`` on ``plane``."""
+    normal = plane[:3]
+    u = np.cross(normal, [1.0, 0.0, 0.0] if abs(normal[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    axes = np.c_[u, np.cross(normal, u)]  # two in-plane directions
+    try:
+        outline = Delaunay(support[:: max(1, len(support) // sample)] @ axes)
+    except QhullError:  # the support's points on one line: nothing lies over them
+        return [np.zeros(len(points), bool) for points in point_sets]
+    return [outline.find_simplex(points @ axes) >= 0 for points in point_sets]
 
 
 def _area_cells(points: np.ndarray, plane: np.ndarray, cell_m: float) -> int:

@@ -177,6 +177,26 @@ def test_support_layers_go_and_parts_tops_in_line_stay(box_surface) -> None:
     assert np.mean(cKDTree(kept).query(tops)[0] < 0.004) > 0.9  # the top faces are all there
 
 
+def test_with_no_table_a_parts_large_face_is_no_support(box_surface) -> None:
+    """Parts floating (surface samples, no table): the largest plane is a 16 x 14 cm plate's
+    face, over a fifth of the points. With parts beside the plate's outline, or on both sides of
+    it, it is no support, and nothing is cut away (the old cut dropped a whole side)."""
+    from telepick.detector.config import DetectionConfig
+    from telepick.detector.detector import Detector
+
+    plate, _ = box_surface(np.array([0.16, 0.14, 0.015]), 0.003)
+    cube, _ = box_surface(np.array([0.04, 0.04, 0.04]), 0.003)
+    no_support = DetectionConfig(visibility=False, cluster_hypotheses=False)
+    any_plane = no_support.model_copy(update={"support_min_over": 0.0, "support_max_below": 1e9})
+    for offsets in ([(0, 0, 0.05), (0.14, 0, 0.0), (-0.13, 0.05, 0.03)], [(0, 0, 0.05), (0, 0, -0.05), (0.03, 0.03, 0.06)]):
+        points = np.vstack([plate, *(cube + offset for offset in offsets)])
+        scene = Detector(no_support).prepare_scene(points)
+        assert scene.plane is None
+        assert np.all(cKDTree(scene.points).query(points)[0] < 0.005)  # every part kept whole
+        cut = Detector(any_plane).prepare_scene(points)
+        assert cut.plane is not None and np.mean(cKDTree(cut.points).query(points)[0] < 0.005) < 0.8
+
+
 def test_an_empty_scene_is_refused() -> None:
     import pytest
 
