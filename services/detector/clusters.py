@@ -415,3 +415,61 @@ def segments(
             for piece in large:
                 add(m[pieces == piece], frozenset({label, -1}))
     return out
+
+
+def resting_poses(
+    seeds: np.ndarray, centre: np.ndarray, lowest: np.ndarray, rests: np.ndarray, *, plane: np.ndarray, yaws: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The template resting on ``plane``: rotations (R, 3, 3), each of its faces ``rests`` at
+    ``yaws`` turns about the plane's normal, and translations (S, R, 3) that put its ``centre``
+    over each of the ``seeds`` (scene points, taken along the plane) and its ``lowest`` points
+    (the hull) on the plane."""
+    up, offset = plane[:3], plane[3]
+    turns = _yaw(np.arange(yaws) * 2 * np.pi / yaws)
+    r = np.einsum("ij,yjk,fkl->yfil", _rotation_to(np.array([0.0, 0.0, 1.0]), up), turns, rests).reshape(-1, 3, 3)
+    heights = np.einsum("hij,mj->hmi", r, lowest) @ up  # (R, M): each lowest point's height
+    on_plane = seeds - np.outer(seeds @ up + offset, up)
+    lift = (r @ centre) @ up - heights.min(axis=1)
+    return r, on_plane[:, None, :] + (np.outer(lift, up) - r @ centre)[None]
+
+
+def occupancy(points: np.ndarray, cell_m: float, reach_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """A grid of ``cell_m`` cells over the points, each holding 1 - (its distance to the nearest
+    point's cell) / ``reach_m`` (0 from ``reach_m`` on), and its lower corner: what
+    :func:`occupancy_support` looks poses up in. (Graded, so that the poses a coarse search
+    sets a few mm off the true one still outrank those that straddle other parts.)"""
+    from scipy.ndimage import distance_transform_edt
+
+    low = points.min(axis=0) - reach_m - cell_m
+    shape = np.ceil((points.max(axis=0) + reach_m + cell_m - low) / cell_m).astype(int) + 1
+    empty = np.ones(shape, bool)
+    empty[tuple(((points - low) / cell_m).astype(int).T)] = False
+    return np.clip(1.0 - distance_transform_edt(empty) * (cell_m / reach_m), 0.0, None), low
+
+
+def occupancy_support(
+    rotations: np.ndarray, translations: np.ndarray, points: np.ndarray, normals: np.ndarray | None,
+    grid: tuple[np.ndarray, np.ndarray], *, cell_m: float, towards: np.ndarray | None = None,
+    sample: int = 0, seed: int = 0,
+) -> np.ndarray:
+    """For each pose (``rotations`` (R, 3, 3) with ``translations`` (..., R, 3)), the summed
+    credit (:func:`occupancy`) of the model ``points`` where they land: of those whose
+    ``normals`` face the unit direction ``towards`` when given (what one sensor sees), and
+    ``sample`` of those per rotation when > 0. A quick, rough support to rank many poses by,
+    shaped as ``translations`` without its last axis."""
+    credit, low = grid
+    counted = np.ones((len(rotations), len(points)), bool)
+    if towards is not None and normals is not None:
+        counted = np.einsum("rij,mj->rmi", rotations, normals) @ towards > 0
+    chosen = np.broadcast_to(points, (len(rotations), *points.shape))
+    if 0 < sample < len(points):
+        # The first ``sample`` counted points of one random order, per rotation.
+        rank = np.random.default_rng(seed).permutation(len(points))
+        order = np.argsort(np.where(counted, rank, len(points) + rank), axis=1)[:, :sample]
+        counted, chosen = np.take_along_axis(counted, order, axis=1), points[order]
+    turned = np.einsum("rij,rmj->rmi", rotations, chosen)  # (R, M, 3)
+    cells = np.floor((turned + translations[..., None, :] - low) / cell_m).astype(np.int64)
+    inside = np.all((cells >= 0) & (cells < credit.shape), axis=-1) & counted
+    support = np.zeros(inside.shape)
+    support[inside] = credit[tuple(cells[inside].T)]
+    return support.sum(axis=-1)

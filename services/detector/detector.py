@@ -19,7 +19,11 @@ scene; ``Detector.detect`` then runs, for each template::
                      a pose on a scene cluster that holds one object instead joins the second
                      generator's starts there (principal axes and resting faces, a batched ICP
                      of the cluster, the best refined on the cluster alone; also on unions of
-                     close clusters and on a cluster's pieces, see clusters.segments)
+                     close clusters and on a cluster's pieces, see clusters.segments); on a
+                     cluster too large for the template (parts that touch) a third generator
+                     rests the template on the support over a grid of seeds and yaws, ranks
+                     the poses by a graded occupancy of the cluster, and fits the best onto the
+                     scene (model -> scene), then on the points they explain
     verification     enough of the model supported, tight fit, no scene points inside the model
     near-symmetries  each kept instance's poses turned by the template's near-symmetries (a
                      face flipped, a quarter turn: what a noisy view confuses) are refined and
@@ -58,7 +62,10 @@ from .clusters import (
     batched_icp,
     hull_points,
     initial_poses,
+    occupancy,
+    occupancy_support,
     rest_rotations,
+    resting_poses,
     segments,
 )
 from .config import DetectionConfig
@@ -488,6 +495,8 @@ class Detector:
                 if label >= 0:
                     starts.setdefault(label, []).append(pose)
             found += self._cluster_instances(scene, template, starts)
+            if c.packed_hypotheses:
+                found += self._packed_instances(scene, template, found)
         return self._with_alternatives(scene, template, found)
 
     def _threaded_candidates(
@@ -724,6 +733,56 @@ class Detector:
             if best is not None:
                 found.append(best)
                 covered[best.cluster] = max(covered.get(best.cluster, 0.0), best.coverage)
+        return found
+
+    def _packed_instances(self, scene: PreparedScene, template: PreparedTemplate, known: list[Found]) -> list[Found]:
+        """The third generator, for parts that touch: on each cluster too large for the template,
+        the template resting on the support (each face, ``cluster_yaws`` turns) over seeds
+        ``packed_seed_spacing_m`` apart, ranked by :func:`occupancy_support`. The best
+        ``packed_refine`` that differ (and lie away from the ``known`` instances, which the
+        other generators found) are fitted onto the scene, verified, and fitted at last on the
+        scene points they explain."""
+        c = self.config
+        if scene.plane is None or template.rests is None or not len(template.rests) or c.packed_refine == 0:
+            return []
+        largest = c.cluster_extent_factor * template.diameter_m
+        apart = 0.25 * template.diameter_m
+        taken = np.array([f.scene_from_model[:3, 3] for f in known]).reshape(-1, 3)
+        points, normals = self._facing_points(template)
+        up = scene.plane[:3]
+        found: list[Found] = []
+        for segment in self._segments(scene):
+            if len(segment.labels) > 1 or -1 in segment.labels or segment.extent <= largest:
+                continue  # only whole clusters, and those that hold several objects
+            cluster = scene.points[segment.members]
+            seeds = cluster[grid_subsample(cluster - np.outer(cluster @ up, up), c.packed_seed_spacing_m)]
+            rotations, translations = resting_poses(
+                seeds, template.points.mean(axis=0), self._hull(template), template.rests,
+                plane=scene.plane, yaws=c.cluster_yaws,
+            )  # fmt: skip
+            towards = None
+            if scene.viewpoint is not None:
+                towards = scene.viewpoint - cluster.mean(axis=0)
+                towards /= np.linalg.norm(towards)
+            support = occupancy_support(
+                rotations, translations, points, normals, occupancy(cluster, c.packed_cell_m, c.packed_reach_m),
+                cell_m=c.packed_cell_m, towards=towards, sample=c.packed_sample,
+            )  # fmt: skip
+            seed_of, rotation_of = np.unravel_index(np.argsort(-support, axis=None, kind="stable"), support.shape)
+            poses = np.tile(np.eye(4), (len(seed_of), 1, 1))
+            poses[:, :3, :3], poses[:, :3, 3] = rotations[rotation_of], translations[seed_of, rotation_of]
+            if len(taken):
+                poses = poses[np.linalg.norm(poses[:, None, :3, 3] - taken[None], axis=2).min(axis=1) > apart]
+            for pose in _distinct(poses, c.packed_refine, apart, turn_deg=c.packed_distinct_deg):
+                instance = self._verify(scene, template, self._refine_onto_scene(scene, template, pose))
+                if instance is None or instance.seen < c.packed_min_seen:
+                    continue
+                own = Segment(instance.support, 0.0, frozenset({-1}), segment.key)
+                pose = self._refine_on_segment(scene, template, instance.scene_from_model, own)
+                polished = self._verify(scene, template, pose)
+                if polished is not None and polished.seen >= c.packed_min_seen and self._choice(polished) > self._choice(instance):
+                    instance = polished
+                found.append(instance)
         return found
 
     def _choice(self, found: Found) -> float:
@@ -1039,6 +1098,30 @@ class Detector:
         result = self._icp.register(Cloud(crop), pyramid, initial=np.linalg.inv(pose))
         return np.linalg.inv(result.target_from_source)
 
+    def _refine_onto_scene(self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray) -> np.ndarray:
+        """Point-to-plane ICP (Open3D's) of the template's points onto the scene's working points
+        near it, pairing ever closer (``packed_refine_thresholds_m``): model -> scene, since
+        the scene around a part that touches others holds theirs too, and a close start only
+        needs the model's own surface to find its own."""
+        import open3d as o3d
+
+        c = self.config
+        near = scene.tree.query_ball_point(pose[:3, 3], 0.5 * template.diameter_m + c.crop_margin_m)
+        if len(near) < 20:
+            return pose
+        points, normals = self._facing_points(template)
+        source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+        target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.points[near]))
+        target.normals = o3d.utility.Vector3dVector(scene.normals[near])
+        estimation = o3d.pipelines.registration.TransformationEstimationPointToPlane()
+        criteria = o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=15)
+        with open3d_threads(1):
+            for threshold in c.packed_refine_thresholds_m:
+                pose = o3d.pipelines.registration.registration_icp(
+                    source, target, threshold, pose, estimation, criteria
+                ).transformation
+        return np.asarray(pose)
+
     def _refine_on_segment(
         self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray, segment: Segment
     ) -> np.ndarray:
@@ -1204,11 +1287,13 @@ def near_symmetries(points: np.ndarray, tree: cKDTree, factor: float, count: int
     return out[np.argsort(spread, kind="stable")][:count]
 
 
-def _distinct(poses: np.ndarray, count: int, apart_m: float) -> list[np.ndarray]:
-    """The first ``count`` poses (best first) that differ from the ones before them."""
+def _distinct(poses: np.ndarray, count: int, apart_m: float, turn_deg: float = 18.2) -> list[np.ndarray]:
+    """The first ``count`` poses (best first) that differ from the ones before them: by
+    ``apart_m`` in place, or ``turn_deg`` in rotation."""
     out: list[np.ndarray] = []
+    least_trace = 1 + 2 * np.cos(np.radians(turn_deg))
     for pose in poses:
-        if all(np.linalg.norm(pose[:3, 3] - o[:3, 3]) > apart_m or np.trace(pose[:3, :3].T @ o[:3, :3]) < 2.9 for o in out):
+        if all(np.linalg.norm(pose[:3, 3] - o[:3, 3]) > apart_m or np.trace(pose[:3, :3].T @ o[:3, :3]) < least_trace for o in out):
             out.append(pose)
         if len(out) == count:
             break

@@ -295,3 +295,50 @@ def test_a_tilted_thin_plate_does_not_slide_off_in_its_refinement(shared_data: P
     true = cKDTree(template.points @ pose[:3, :3].T + pose[:3, 3])
     moved = template.points @ found[0].scene_from_model[:3, :3].T + found[0].scene_from_model[:3, 3]
     assert true.query(moved)[0].mean() < 0.003  # ADI under 3 mm (of a 79 mm part)
+
+
+def test_parts_that_touch_are_found_by_the_packed_generator(ray_cast: Callable) -> None:
+    """A block, a drum and a cone on a table, 0.5 mm apart: one cluster, too large for any of
+    them. With the Hough generator off (to see the third generator on its own), the cluster
+    generator finds at most one of them; the packed one, each where it lies."""
+    o3d = pytest.importorskip("open3d")
+    from scipy.spatial import cKDTree
+
+    from telepick.detector.config import DetectionConfig
+    from telepick.detector.detector import Detector
+    from telepick.objectdb.files import sample_surface
+
+    gap = 0.0005
+    shapes = {
+        "block": o3d.geometry.TriangleMesh.create_box(0.06, 0.04, 0.025).translate([-0.03, -0.02, 0.0]),
+        "drum": o3d.geometry.TriangleMesh.create_cylinder(0.02, 0.05, 48, 4).translate([0, 0, 0.025]),
+        "cone": o3d.geometry.TriangleMesh.create_cone(0.025, 0.045, 48, 4),
+    }
+    places = {"drum": [0.0, 0.0], "block": [0.0, 0.04 + gap], "cone": [0.055 + gap, 0.04 + gap]}
+    world = o3d.t.geometry.RaycastingScene()
+    table = o3d.geometry.TriangleMesh.create_box(0.6, 0.6, 0.01).translate([-0.3, -0.3, -0.01])
+    world.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(table))
+    for name, mesh in shapes.items():
+        world.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(o3d.geometry.TriangleMesh(mesh).translate([*places[name], 0.0])))
+    rng = np.random.default_rng(1)
+    points, normals = ray_cast(
+        world, np.array([0.1, -0.05, 0.5]), center=(0.01, 0.02, 0.02), noise=lambda r: rng.normal(0, 0.001, r.shape)
+    )
+    surfaces = {name: sample_surface(np.asarray(m.vertices), np.asarray(m.triangles), count=20000, seed=0) for name, m in shapes.items()}
+
+    def found_where_they_lie(packed: bool) -> set[str]:
+        detector = Detector(DetectionConfig(hough_hypotheses=False, packed_hypotheses=packed))
+        scene = detector.prepare_scene(points, normals=normals)
+        assert len(np.unique(scene.labels[scene.labels >= 0])) == 1  # the three touch: one cluster
+        templates = [detector.prepare_template(name, p, normals=n) for name, (p, n, _) in surfaces.items()]
+        right = set()
+        for instance in detector.detect(scene, templates):
+            model = surfaces[instance.name][0][::10]
+            pose = instance.scene_from_model
+            true = model + [*places[instance.name], 0.0]
+            if cKDTree(true).query(model @ pose[:3, :3].T + pose[:3, 3])[0].mean() < 0.0015:  # ADI: all symmetric
+                right.add(instance.name)
+        return right
+
+    assert len(found_where_they_lie(packed=False)) <= 1
+    assert found_where_they_lie(packed=True) == set(shapes)

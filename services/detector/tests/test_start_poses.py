@@ -5,7 +5,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from telepick.detector.clusters import facing_centres, initial_poses, rest_rotations
+from telepick.detector.clusters import (
+    facing_centres,
+    initial_poses,
+    occupancy,
+    occupancy_support,
+    rest_rotations,
+    resting_poses,
+)
 from telepick.detector.detector import Detector, Found
 
 
@@ -79,3 +86,39 @@ def test_choice_refuses_a_template_that_leaves_part_of_the_cluster_unexplained()
     from telepick.detector.config import DetectionConfig
 
     assert Detector(DetectionConfig(choice_coverage_power=0))._choice(smaller) > Detector()._choice(right)
+
+
+def test_resting_poses_stand_the_part_on_the_plane_over_each_seed(box_surface) -> None:
+    """On a tilted plane: every pose's lowest model point touches it, and its centre lies
+    straight over (along the normal) the seed it was made for."""
+    box, _ = box_surface(np.array([0.06, 0.04, 0.02]), 0.004)
+    up = np.array([0.1, -0.2, 1.0]) / np.linalg.norm([0.1, -0.2, 1.0])
+    plane = np.r_[up, -0.05]  # 5 cm along the normal from the origin
+    seeds = np.array([[0.1, 0.0, 0.3], [-0.05, 0.08, 0.0]])
+    rotations, translations = resting_poses(seeds, box.mean(axis=0), box, rest_rotations(box), plane=plane, yaws=6)
+    assert translations.shape == (2, len(rotations), 3)
+    for s, seed in enumerate(seeds):
+        for r, rotation in enumerate(rotations):
+            posed = box @ rotation.T + translations[s, r]
+            assert abs((posed @ up + plane[3]).min()) < 1e-9
+            offset = posed.mean(axis=0) - seed
+            assert np.linalg.norm(offset - (offset @ up) * up) < 1e-9
+
+
+def test_occupancy_support_ranks_the_true_pose_of_packed_boxes_first(box_surface) -> None:
+    """Three boxes side by side, 2 mm apart: of the resting poses of one of them over a 1 cm
+    seed grid, the best by occupancy support lies within a seed step and a yaw step of it."""
+    rng = np.random.default_rng(0)
+    sizes = [np.array([0.06, 0.04, 0.03]), np.array([0.03, 0.03, 0.05]), np.array([0.05, 0.05, 0.02])]
+    centres = [np.array([0.0, 0.0, 0.015]), np.array([0.047, 0.005, 0.025]), np.array([-0.057, -0.005, 0.01])]
+    scene = np.vstack([box_surface(size, 0.004)[0] + centre for size, centre in zip(sizes, centres, strict=True)])
+    scene = scene[scene[:, 2] > 0.001] + rng.normal(0, 0.001, (np.count_nonzero(scene[:, 2] > 0.001), 3))
+    model, normals = box_surface(sizes[0], 0.004)
+    plane = np.array([0.0, 0.0, 1.0, 0.0])
+    grid = np.arange(-0.08, 0.08 + 1e-9, 0.01)
+    seeds = np.c_[np.repeat(grid, len(grid)), np.tile(grid, len(grid)), np.zeros(len(grid) ** 2)] + [0.003, -0.004, 0]
+    rotations, translations = resting_poses(seeds, np.zeros(3), model, rest_rotations(model), plane=plane, yaws=12)
+    support = occupancy_support(rotations, translations, model, normals, occupancy(scene, 0.003, 0.005), cell_m=0.003)
+    s, r = np.unravel_index(np.argmax(support), support.shape)
+    assert np.linalg.norm(translations[s, r] - centres[0]) < 0.01
+    assert np.allclose(np.abs(rotations[r] @ [1.0, 0.0, 0.0]), [1.0, 0.0, 0.0], atol=0.02)  # long side along x
