@@ -205,28 +205,6 @@ class DetectionConfig(_Section):
         description="A cluster's pieces at this radius are also tried as one object each (parts nearly touching; 0: never)",
     )
     cluster_points: int = Field(default=150, ge=10, description="Cluster points the batched ICP uses")
-    packed_hypotheses: bool = Field(
-        default=True,
-        description="On a cluster too large for the template (parts that touch), also try the template resting "
-        "on the support at every seed and yaw, ranked by how many of its points land next to the cluster's",
-    )
-    packed_seed_spacing_m: float = Field(default=0.015, gt=0, description="Seeds of the packed generator, this far apart")
-    packed_cell_m: float = Field(default=0.003, gt=0, description="The packed generator's grid cells")
-    packed_reach_m: float = Field(
-        default=0.005, gt=0, description="A model point this far from the cluster's points earns nothing, nearer: more"
-    )
-    packed_sample: int = Field(default=48, ge=1, description="Facing model points each packed pose is ranked on")
-    packed_refine: int = Field(default=3, ge=0, description="Best distinct packed poses refined per cluster")
-    packed_min_seen: float = Field(
-        default=0.45, ge=0, le=1,
-        description="A packed pose's instance explains at least this share of what the sensor could see of it (of "
-        "the model, fused): it is tried where other parts stand, which support a wrong one in part (parts found "
-        "so in the test scenes: 0.57-0.95; wrong ones: 0.23-0.36)",
-    )
-    packed_distinct_deg: float = Field(default=60.0, gt=0, description="Packed poses this much turned are distinct")
-    packed_refine_thresholds_m: list[float] = Field(
-        default=[0.008, 0.004], min_length=1, description="Pairing distance per stage of a packed pose's ICP"
-    )
     cluster_yaws: int = Field(default=12, ge=1, description="Yaws tried per resting face")
     cluster_facing_cell_m: float = Field(
         default=0.008, ge=0,
@@ -276,6 +254,29 @@ class DetectionConfig(_Section):
     cluster_refine_max_shift: float = Field(
         default=0.15, gt=0,
         description="A refinement moving the part's centre farther (x its diameter) slid along a face: the crop's LM-ICP refines it instead",
+    )
+    # Packed hypotheses (a third generator: the template resting on the support where parts touch).
+    packed_hypotheses: bool = Field(
+        default=True,
+        description="On a cluster too large for the template (parts that touch), also try the template resting "
+        "on the support at every seed and yaw, ranked by how near the cluster's points its facing points land",
+    )
+    packed_seed_spacing_m: float = Field(default=0.015, gt=0, description="Seeds of the packed generator, this far apart")
+    packed_cell_m: float = Field(default=0.003, gt=0, description="The packed generator's grid cells")
+    packed_reach_m: float = Field(
+        default=0.005, gt=0, description="A model point this far from the cluster's points earns nothing, nearer: more"
+    )
+    packed_sample: int = Field(default=48, ge=1, description="Facing model points each packed pose is ranked on")
+    packed_refine: int = Field(default=3, ge=0, description="Best distinct packed poses refined per cluster")
+    packed_min_seen: float = Field(
+        default=0.45, ge=0, le=1,
+        description="A packed pose's instance explains at least this share of what the sensor could see of it (of "
+        "the model, fused): it is tried where other parts stand, which support a wrong one in part (parts found "
+        "so in the test scenes: 0.57-0.95; wrong ones: 0.23-0.36)",
+    )
+    packed_distinct_deg: float = Field(default=60.0, gt=0, description="Packed poses this much turned are distinct")
+    packed_refine_thresholds_m: list[float] = Field(
+        default=[0.008, 0.004], min_length=1, description="Pairing distance per stage of a packed pose's ICP"
     )
     viewpoint_refine: bool = Field(
         default=True,

@@ -1114,8 +1114,8 @@ class Detector:
         target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.points[near]))
         target.normals = o3d.utility.Vector3dVector(scene.normals[near])
         estimation = o3d.pipelines.registration.TransformationEstimationPointToPlane()
-        criteria = o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=15)
-        with open3d_threads(1):
+        criteria = o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=c.cluster_refine_iterations)
+        with open3d_threads(c.open3d_threads):
             for threshold in c.packed_refine_thresholds_m:
                 pose = o3d.pipelines.registration.registration_icp(
                     source, target, threshold, pose, estimation, criteria
