@@ -152,7 +152,12 @@ class DetectionConfig(_Section):
         default=2.0, gt=0,
         description="The plane supports a part (max_sink_m) when it covers (this x the part's diameter)^2 or more",
     )
-    max_overlap: float = Field(default=0.3, ge=0, le=1, description="Most shared scene support with a better instance")
+    max_overlap: float = Field(
+        default=0.3, ge=0, le=1, description="Most of an instance's support that may lie on a better one's surface"
+    )
+    overlap_cell_m: float = Field(
+        default=0.006, gt=0, description="Shared support is counted in voxels this large"
+    )
     max_instances: int = Field(default=10, ge=1, description="Most instances of one template")
     explained_m: float = Field(
         default=0.008, gt=0,

@@ -30,7 +30,8 @@ scene; ``Detector.detect`` then runs, for each template::
                      verified too; the best explanation of the instance's cluster stays
 
 and finally resolves conflicts between instances (of the same or other templates) that claim
-the same scene points: the better-supported one stays. Within one scene cluster (one object)
+the same scene points: the better-supported one stays (a worse one whose support lies on its
+posed surface, counted in voxels, goes). Within one scene cluster (one object)
 the explanations are ranked by support x how closely the cluster's points lie on the posed
 model (a soft share, so the better of two near-symmetric twins wins).
 """
@@ -209,6 +210,11 @@ class Found:
     seen: float = 0.0  # share of the model's points the sensor could see that are supported (fitness without a view)
     through: float = 0.0  # share of those points where the sensor saw past the model's surface
     viewed: bool = False  # judged by what one sensor saw (seen and through are the view's)
+    # Voxels (overlap_cell_m) of its support's points and of its posed model's surface: a worse
+    # instance whose support lies on a better one's surface is that one's. (The support's
+    # indices alone miss it: two poses on one noisy surface pick different scene points.)
+    support_cells: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
+    surface_cells: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
 
 
 def _blas(method: Callable[..., Any]) -> Callable[..., Any]:
@@ -802,7 +808,8 @@ class Detector:
         return found.score * found.explained * found.coverage**c.choice_coverage_power * seen * tight
 
     def resolve(self, candidates: list[Found]) -> list[Found]:
-        """Best first; drop an instance whose scene support a better one mostly claims.
+        """Best first; drop an instance whose scene support lies mostly (over ``max_overlap``)
+        on a better one's posed surface (both counted in ``overlap_cell_m`` voxels).
 
         A cluster of the scene that holds one object (see ``Found.cluster``) keeps only its
         best explanation (share of the template supported x share of the cluster explained),
@@ -820,12 +827,12 @@ class Detector:
         kept: list[Found] = []
         claimed = np.zeros(0, dtype=np.int64)
         for candidate in sorted(candidates, key=lambda f: (-f.score, f.name)):
-            if len(candidate.support) and len(claimed):
-                shared = np.isin(candidate.support, claimed, assume_unique=False).mean()
+            if len(candidate.support_cells) and len(claimed):
+                shared = np.isin(candidate.support_cells, claimed).mean()
                 if shared > self.config.max_overlap:
                     continue
             kept.append(candidate)
-            claimed = unique_ints(np.r_[claimed, candidate.support])
+            claimed = unique_ints(np.r_[claimed, candidate.surface_cells])
         return kept
 
     # Private interface ----------------------------------------------------------------------
@@ -1255,6 +1262,8 @@ class Detector:
             seen,
             through,
             evidence is not None,
+            voxel_keys(scene.points[support], c.overlap_cell_m),
+            unique_ints(voxel_keys(moved, c.overlap_cell_m)),
         )
 
 

@@ -197,6 +197,40 @@ def test_with_no_table_a_parts_large_face_is_no_support(box_surface) -> None:
         assert cut.plane is not None and np.mean(cKDTree(cut.points).query(points)[0] < 0.005) < 0.8
 
 
+def test_an_instance_lying_on_a_better_ones_surface_is_dropped(box_surface) -> None:
+    """A 6 x 4 x 3 cm box and a cube beside it, 2 mm of noise. A thin plate posed on the box's
+    top face is supported there (verified), but that surface is the better instance's: resolve
+    drops it, counting the overlap in voxels of the points (the same with none of the plate's
+    support indices shared: two poses on one noisy surface pick different points), and keeps
+    the cube."""
+    import dataclasses
+
+    from telepick.detector.detector import Detector
+
+    rng = np.random.default_rng(0)
+    box, box_normals = box_surface(np.array([0.06, 0.04, 0.03]), 0.002)
+    cube, cube_normals = box_surface(np.array([0.03, 0.03, 0.03]), 0.002)
+    plate, plate_normals = box_surface(np.array([0.05, 0.035, 0.006]), 0.002)
+    points = np.vstack([box, cube + [0.1, 0.0, 0.0]])
+    detector = Detector()
+    scene = detector.prepare_scene(points + rng.normal(0, 0.002, points.shape), normals=np.vstack([box_normals, cube_normals]))
+
+    def posed(name: str, model: np.ndarray, normals: np.ndarray, at: list[float]):  # noqa: ANN202
+        pose = np.eye(4)
+        pose[:3, 3] = at
+        found = detector.verify_pose(scene, detector.prepare_template(name, model, normals=normals), pose)
+        assert found is not None
+        return found
+
+    on_box = posed("box", box, box_normals, [0.0, 0.0, 0.0])
+    on_top = posed("plate", plate, plate_normals, [0.002, 0.0, 0.0135])
+    beside = posed("cube", cube, cube_normals, [0.1, 0.0, 0.0])
+    assert on_top.score < on_box.score
+    assert [f.name for f in detector.resolve([on_top, beside, on_box])] == ["box", "cube"]
+    elsewhere = dataclasses.replace(on_top, support=on_top.support + len(scene.points))  # no index shared
+    assert [f.name for f in detector.resolve([elsewhere, beside, on_box])] == ["box", "cube"]
+
+
 def test_an_empty_scene_is_refused() -> None:
     import pytest
 
