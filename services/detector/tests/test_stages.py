@@ -186,11 +186,11 @@ def test_with_no_table_a_parts_large_face_is_no_support(box_surface) -> None:
 
     plate, _ = box_surface(np.array([0.16, 0.14, 0.015]), 0.003)
     cube, _ = box_surface(np.array([0.04, 0.04, 0.04]), 0.003)
-    no_support = DetectionConfig(visibility=False, cluster_hypotheses=False)
-    any_plane = no_support.model_copy(update={"support_min_over": 0.0, "support_max_below": 1e9})
+    checked = DetectionConfig(visibility=False, cluster_hypotheses=False)
+    any_plane = checked.model_copy(update={"support_min_over": 0.0, "support_max_below": 1e9})
     for offsets in ([(0, 0, 0.05), (0.14, 0, 0.0), (-0.13, 0.05, 0.03)], [(0, 0, 0.05), (0, 0, -0.05), (0.03, 0.03, 0.06)]):
         points = np.vstack([plate, *(cube + offset for offset in offsets)])
-        scene = Detector(no_support).prepare_scene(points)
+        scene = Detector(checked).prepare_scene(points)
         assert scene.plane is None
         assert np.all(cKDTree(scene.points).query(points)[0] < 0.005)  # every part kept whole
         cut = Detector(any_plane).prepare_scene(points)
@@ -205,7 +205,7 @@ def test_an_instance_lying_on_a_better_ones_surface_is_dropped(box_surface) -> N
     the cube."""
     import dataclasses
 
-    from telepick.detector.detector import Detector
+    from telepick.detector.detector import Detector, Found
 
     rng = np.random.default_rng(0)
     box, box_normals = box_surface(np.array([0.06, 0.04, 0.03]), 0.002)
@@ -215,7 +215,7 @@ def test_an_instance_lying_on_a_better_ones_surface_is_dropped(box_surface) -> N
     detector = Detector()
     scene = detector.prepare_scene(points + rng.normal(0, 0.002, points.shape), normals=np.vstack([box_normals, cube_normals]))
 
-    def posed(name: str, model: np.ndarray, normals: np.ndarray, at: list[float]):  # noqa: ANN202
+    def posed(name: str, model: np.ndarray, normals: np.ndarray, at: list[float]) -> Found:
         pose = np.eye(4)
         pose[:3, 3] = at
         found = detector.verify_pose(scene, detector.prepare_template(name, model, normals=normals), pose)
