@@ -89,7 +89,7 @@ from .grouping import (
 from .keypoints import harris3d
 from .surface import downsample, surface_normals
 from .threads import blas_threads, open3d_threads
-from .viewpoint import bare_viewpoint, single_viewpoint
+from .viewpoint import bare_viewpoint, plane_axes, single_viewpoint
 
 __all__ = ["Detector", "Found", "PreparedScene", "PreparedTemplate", "grid_subsample"]
 
@@ -770,8 +770,11 @@ class Detector:
             if scene.viewpoint is not None:
                 towards = scene.viewpoint - cluster.mean(axis=0)
                 towards /= np.linalg.norm(towards)
+            # The cluster's grid is the same for every template: made once per scene.
+            make = functools.partial(occupancy, cluster, c.packed_cell_m, c.packed_reach_m)
+            grid = _once(scene.cache, ("occupancy", segment.key), make)
             support = occupancy_support(
-                rotations, translations, points, normals, occupancy(cluster, c.packed_cell_m, c.packed_reach_m),
+                rotations, translations, points, normals, grid,
                 cell_m=c.packed_cell_m, towards=towards, sample=c.packed_sample,
             )  # fmt: skip
             seed_of, rotation_of = np.unravel_index(np.argsort(-support, axis=None, kind="stable"), support.shape)
@@ -1116,8 +1119,9 @@ class Detector:
         near = scene.tree.query_ball_point(pose[:3, 3], 0.5 * template.diameter_m + c.crop_margin_m)
         if len(near) < 20:
             return pose
-        points, normals = self._facing_points(template)
-        source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+        source = _once(template.cache, "o3d_facing", lambda: o3d.geometry.PointCloud(
+            o3d.utility.Vector3dVector(self._facing_points(template)[0])
+        ))  # fmt: skip
         target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.points[near]))
         target.normals = o3d.utility.Vector3dVector(scene.normals[near])
         estimation = o3d.pipelines.registration.TransformationEstimationPointToPlane()
@@ -1336,10 +1340,7 @@ def noise_exponent(points: np.ndarray, residuals: np.ndarray, viewpoint: np.ndar
 
 def _over_outline(support: np.ndarray, plane: np.ndarray, *point_sets: np.ndarray, sample: int = 3000) -> list[np.ndarray]:
     """For each set of points, which project inside the outline (convex hull) of ``support`` on ``plane``."""
-    normal = plane[:3]
-    u = np.cross(normal, [1.0, 0.0, 0.0] if abs(normal[0]) < 0.9 else [0.0, 1.0, 0.0])
-    u /= np.linalg.norm(u)
-    axes = np.c_[u, np.cross(normal, u)]  # two in-plane directions
+    axes = np.column_stack(plane_axes(plane[:3]))  # two in-plane directions
     try:
         outline = Delaunay(support[:: max(1, len(support) // sample)] @ axes)
     except QhullError:  # the support's points on one line: nothing lies over them

@@ -26,7 +26,7 @@ import numpy as np
 
 from .config import DetectionConfig
 
-__all__ = ["bare_viewpoint", "camera_frame_viewpoint", "lp_viewpoint", "single_viewpoint", "view_conflicts"]
+__all__ = ["bare_viewpoint", "camera_frame_viewpoint", "lp_viewpoint", "plane_axes", "single_viewpoint", "view_conflicts"]
 
 _DEFAULTS = DetectionConfig.model_fields
 # Conflicts (per point) below which the start sees one depth layer and is kept unsearched: the
@@ -81,7 +81,9 @@ def lp_viewpoint(points: np.ndarray, normals: np.ndarray) -> np.ndarray | None:
     return viewpoint + centre
 
 
-def _basis(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def plane_axes(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit directions square to the unit ``axis`` and to each other: a frame on the plane
+    it is the normal of."""
     other = np.array([0.0, 0.0, 1.0]) if abs(axis[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
     e1 = np.cross(axis, other)
     e1 /= np.linalg.norm(e1)
@@ -114,7 +116,7 @@ def view_conflicts(
     if np.count_nonzero(ahead) < 10:
         return float(len(points)) * 10
     away = np.count_nonzero(np.einsum("ij,ij->i", normals, rays) > 0.05)
-    e1, e2 = _basis(axis)
+    e1, e2 = plane_axes(axis)
     rays, ranges, pts, nrm, along_ = rays[ahead], ranges[ahead], points[ahead], normals[ahead], along[ahead]
     x, y = (rays @ e1) / along_, (rays @ e2) / along_  # the image plane at unit depth
     depth = float(np.median(ranges * along_))
