@@ -62,6 +62,11 @@ class DetectionConfig(_Section):
         "ratio of what stands on it (on a table: 0; faces that line up across floating parts: 0.06-4); "
         "else no plane is removed",
     )
+    support_edge_m: float = Field(
+        default=0.005, ge=0,
+        description="... counting only what lies this far in from the outline's edge: a table's sides, seen past "
+        "its rim, hang below it within 2 mm of it (parts under a floating face: 6-40 mm in)",
+    )
     plane_sample: int = Field(default=8000, ge=0, description="Plane candidates scored on this many points (0: all)")
     max_planes: int = Field(default=3, ge=1, description="Support planes removed (later ones parallel to the first)")
     later_plane_fraction: float = Field(default=0.02, ge=0, le=1, description="Of the scene, for planes after the first")

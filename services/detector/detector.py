@@ -46,7 +46,7 @@ from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
 import numpy as np
-from scipy.spatial import Delaunay, QhullError, cKDTree
+from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from telepick.errors import InputError
 from telepick.fusion.cloud import Cloud, transform_points
@@ -388,9 +388,10 @@ class Detector:
                         above = np.count_nonzero(signed > c.plane_distance_m)
                     if below > above:
                         plane, signed = -plane, -signed
-                    over, under = _over_outline(
-                        cloud.points[inliers], plane, cloud.points[signed > far], cloud.points[signed < -far]
-                    )
+                    support = cloud.points[inliers]
+                    (over,) = _over_outline(support, plane, cloud.points[signed > far])
+                    # A table's sides hang at its edge; a part under a floating face lies within it.
+                    (under,) = _over_outline(support, plane, cloud.points[signed < -far], inset_m=c.support_edge_m)
                     if over.sum() < c.support_min_over * len(over) or under.sum() > c.support_max_below * over.sum():
                         break  # no table: a part's face (or faces lined up across parts), parts all round
                     first = plane
@@ -1338,14 +1339,16 @@ def noise_exponent(points: np.ndarray, residuals: np.ndarray, viewpoint: np.ndar
     return float(np.clip(slope, 0.0, 3.0))
 
 
-def _over_outline(support: np.ndarray, plane: np.ndarray, *point_sets: np.ndarray, sample: int = 3000) -> list[np.ndarray]:
-    """For each set of points, which project inside the outline (convex hull) of ``support`` on ``plane``."""
+def _over_outline(support: np.ndarray, plane: np.ndarray, *point_sets: np.ndarray, inset_m: float = 0.0) -> list[np.ndarray]:
+    """For each set of points, which project inside the outline (convex hull) of ``support`` on
+    ``plane``, at least ``inset_m`` in from its edge."""
     axes = np.column_stack(plane_axes(plane[:3]))  # two in-plane directions
     try:
-        outline = Delaunay(support[:: max(1, len(support) // sample)] @ axes)
+        outline = ConvexHull(support @ axes)  # all of them: a sample's outline falls short of the edge
     except QhullError:  # the support's points on one line: nothing lies over them
         return [np.zeros(len(points), bool) for points in point_sets]
-    return [outline.find_simplex(points @ axes) >= 0 for points in point_sets]
+    edges = outline.equations  # unit outward normals: a point's signed distance to each edge
+    return [((points @ axes) @ edges[:, :2].T + edges[:, 2]).max(axis=1, initial=-np.inf) < -inset_m for points in point_sets]
 
 
 def _area_cells(points: np.ndarray, plane: np.ndarray, cell_m: float) -> int:

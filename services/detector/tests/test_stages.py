@@ -197,6 +197,34 @@ def test_with_no_table_a_parts_large_face_is_no_support(box_surface) -> None:
         assert cut.plane is not None and np.mean(cKDTree(cut.points).query(points)[0] < 0.005) < 0.8
 
 
+def test_a_table_whose_sides_are_seen_is_still_the_support(box_surface) -> None:
+    """A 2 cm thick table seen past its rim: the two sides towards the camera hang below the
+    top's plane, at the top's outline. They are its edge, not parts under a floating face, so
+    the table is cut away with them and the parts on it are all kept; counted up to the very
+    edge, the sides alone would make it no support."""
+    from telepick.detector.config import DetectionConfig
+    from telepick.detector.detector import Detector
+
+    rng = np.random.default_rng(5)
+    g = np.arange(-0.25, 0.25, 0.003)
+    side, down = (a.ravel() for a in np.meshgrid(g, np.arange(-0.02, 0.0, 0.003)))
+    rim = np.full(side.size, g.max())
+    sides = np.vstack([np.c_[rim, side, down], np.c_[side, rim, down]])
+    sides += rng.normal(0, 0.001, sides.shape)
+    cube, _ = box_surface(np.array([0.04, 0.04, 0.04]), 0.003)
+    parts = np.vstack([cube + [x, y, 0.02] for x, y in ((-0.1, 0.0), (0.1, 0.05), (0.0, -0.12))])
+    points = np.vstack([_table(rng), sides, parts])
+    checked = DetectionConfig(visibility=False, cluster_hypotheses=False)
+    scene = Detector(checked).prepare_scene(points)
+    assert scene.plane is not None and abs(scene.plane[2]) > 0.99
+    assert np.all(np.abs(scene.points @ scene.plane[:3] + scene.plane[3]) > checked.plane_distance_m)
+    standing = parts[parts[:, 2] > 2 * checked.plane_distance_m]
+    assert np.mean(cKDTree(scene.points).query(standing)[0] < 0.005) > 0.95  # the parts all kept
+    assert np.all(scene.points[:, 2] > 0.0)  # and nothing of the table (its sides went with it)
+    at_the_edge = Detector(checked.model_copy(update={"support_edge_m": 0.0})).prepare_scene(points)
+    assert at_the_edge.plane is None
+
+
 def test_an_instance_lying_on_a_better_ones_surface_is_dropped(box_surface) -> None:
     """A 6 x 4 x 3 cm box and a cube beside it, 2 mm of noise. A thin plate posed on the box's
     top face is supported there (verified), but that surface is the better instance's: resolve
