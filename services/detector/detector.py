@@ -795,25 +795,31 @@ class Detector:
                 found.append(instance)
         return found
 
-    def _choice(self, found: Found) -> float:
-        """How well an instance explains its cluster: its support x how closely it explains the
-        cluster's points (soft, so a pose a few mm better wins over its near-symmetric twin) x
-        the share of them it explains at all, to ``choice_coverage_power`` (a cluster is one
-        object: a smaller template that leaves an end of it unexplained is not it, however well
-        the scene supports its own visible surface) x, in a single view, that visible share
-        (support alone favours the larger template, and the twin that predicts more surface
-        than was seen) x how tight its fit is, to ``choice_rmse_power`` (a twin turned half
-        a turn often has as much support, a tenth of a millimetre or two worse)."""
+    def _merit(self, found: Found) -> float:
+        """How well an instance explains what the scene shows of it: its support x, in a single
+        view, the share of its visible surface that was seen (support alone favours the larger
+        template, and the twin that predicts more surface than was seen) x how tight its fit
+        is, to ``choice_rmse_power`` (a twin turned half a turn, or another template laid on the
+        same part, often has as much support, a tenth of a millimetre or two worse)."""
         c = self.config
         seen = found.seen if found.viewed else 1.0
-        tight = (c.max_rmse_m / max(found.rmse_m, 1e-6)) ** c.choice_rmse_power
+        return found.score * seen * (c.max_rmse_m / max(found.rmse_m, 1e-6)) ** c.choice_rmse_power
+
+    def _choice(self, found: Found) -> float:
+        """How well an instance explains its cluster: its merit (above) x how closely it
+        explains the cluster's points (soft, so a pose a few mm better wins over its
+        near-symmetric twin) x the share of them it explains at all, to
+        ``choice_coverage_power`` (a cluster is one object: a smaller template that leaves an
+        end of it unexplained is not it, however well the scene supports its own visible
+        surface)."""
         if found.cluster < 0:
-            return found.score * seen * tight
-        return found.score * found.explained * found.coverage**c.choice_coverage_power * seen * tight
+            return self._merit(found)
+        return self._merit(found) * found.explained * found.coverage**self.config.choice_coverage_power
 
     def resolve(self, candidates: list[Found]) -> list[Found]:
-        """Best first; drop an instance whose scene support lies mostly (over ``max_overlap``)
-        on a better one's posed surface (both counted in ``overlap_cell_m`` voxels).
+        """Best first (by :meth:`_merit`); drop an instance whose scene support lies mostly (over
+        ``max_overlap``) on a better one's posed surface (both counted in ``overlap_cell_m``
+        voxels).
 
         A cluster of the scene that holds one object (see ``Found.cluster``) keeps only its
         best explanation (share of the template supported x share of the cluster explained),
@@ -830,7 +836,7 @@ class Detector:
             candidates = rest + list(best.values())
         kept: list[Found] = []
         claimed = np.zeros(0, dtype=np.int64)
-        for candidate in sorted(candidates, key=lambda f: (-f.score, f.name)):
+        for candidate in sorted(candidates, key=lambda f: (-self._merit(f), f.name)):
             if len(candidate.support_cells) and len(claimed):
                 shared = np.isin(candidate.support_cells, claimed).mean()
                 if shared > self.config.max_overlap:

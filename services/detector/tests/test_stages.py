@@ -225,6 +225,40 @@ def test_a_table_whose_sides_are_seen_is_still_the_support(box_surface) -> None:
     assert at_the_edge.plane is None
 
 
+def test_a_larger_template_laid_on_a_part_loses_to_the_parts_own(box_surface, ray_cast) -> None:
+    """A 6 x 4 x 3 cm box beside a drum it touches (one cluster, two objects), one noisy view.
+    A box 10 % larger, laid on it, explains more model points (support) than the box's own
+    template, but less of what it predicts to be seen, and looser: resolve ranks by both and
+    keeps the box's own template, dropping the larger one."""
+    import open3d as o3d
+
+    from telepick.detector.detector import Detector
+
+    def mesh(shape: o3d.geometry.TriangleMesh, offset: list[float]) -> o3d.t.geometry.TriangleMesh:
+        return o3d.t.geometry.TriangleMesh.from_legacy(shape.translate(offset))
+
+    size = np.array([0.06, 0.04, 0.03])
+    world = o3d.t.geometry.RaycastingScene()
+    world.add_triangles(mesh(o3d.geometry.TriangleMesh.create_box(0.5, 0.5, 0.02), [-0.25, -0.25, -0.02]))
+    world.add_triangles(mesh(o3d.geometry.TriangleMesh.create_box(*size), list(-size / 2 + [0, 0, size[2] / 2])))
+    world.add_triangles(mesh(o3d.geometry.TriangleMesh.create_cylinder(0.025, 0.05, 48), [0, 0.0455, 0.025]))
+    rng = np.random.default_rng(0)
+    points, normals = ray_cast(world, np.array([0.3, -0.2, 0.45]), noise=lambda t: rng.normal(0, 0.0015, t.shape))
+    detector = Detector()
+    scene = detector.prepare_scene(points, normals=normals)
+    found = {}
+    for name, scale in (("own", 1.0), ("larger", 1.1)):
+        surface, outward = box_surface(size * scale, 0.002)
+        template = detector.prepare_template(name, surface, normals=outward)
+        pose = np.eye(4)
+        pose[2, 3] = size[2] * scale / 2
+        found[name] = detector.verify_pose(scene, template, detector._refine(scene, template, pose))
+    own, larger = found["own"], found["larger"]
+    assert own is not None and larger is not None and own.cluster == larger.cluster == -1
+    assert larger.score > own.score and larger.rmse_m > own.rmse_m
+    assert [f.name for f in detector.resolve([larger, own])] == ["own"]
+
+
 def test_an_instance_lying_on_a_better_ones_surface_is_dropped(box_surface) -> None:
     """A 6 x 4 x 3 cm box and a cube beside it, 2 mm of noise. A thin plate posed on the box's
     top face is supported there (verified), but that surface is the better instance's: resolve
