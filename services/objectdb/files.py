@@ -16,7 +16,7 @@ import numpy as np
 from telepick.errors import InputError
 from telepick.messages import ObjectTemplate
 
-__all__ = ["LoadedModel", "load_model", "sample_surface", "template_from_file", "write_template"]
+__all__ = ["LoadedModel", "load_model", "sample_surface", "outer_surface", "template_from_file", "write_template"]
 
 MESH_SUFFIXES = {".ply", ".stl", ".obj", ".off", ".glb", ".gltf"}
 CLOUD_SUFFIXES = {".ply", ".pcd", ".xyz", ".xyzn", ".xyzrgb", ".pts"}
@@ -63,6 +63,40 @@ def sample_surface(
     return points, normals, colours
 
 
+def outer_surface(
+    vertices: np.ndarray, triangles: np.ndarray, points: np.ndarray, normals: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Which surface samples lie on the mesh's outer surface, and their normals turned out.
+
+    Meshes from the field are often not one clean shell: CAD bodies that overlap, a generated
+    union of blobs, a facet wound the wrong way. A face buried inside the solid is never seen,
+    yet its samples would count as the template's surface, and the detector tells inside from
+    outside by the normals. How many solids a point just off a sample lies in is counted along
+    a ray, on each side of its face: the crossings that leave a solid, less those that enter
+    one (by the crossed faces' winding). A sample with solid on both sides is inside and
+    dropped; one whose normal points into the solid, the other side being free, is turned; a
+    sheet with free space on both sides is kept as it is."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(triangles.astype(np.uint32)))
+    a, b, c = (vertices[triangles[:, i]] for i in range(3))
+    face_normals = np.cross(b - a, c - a)
+    step = 1e-5 * max(float(np.linalg.norm(np.ptp(vertices, axis=0))), 1e-9)
+
+    def depth(direction: np.ndarray) -> np.ndarray:
+        rays = np.c_[points + step * direction, direction].astype(np.float32)
+        hits = scene.list_intersections(o3d.core.Tensor(rays))
+        ray = hits["ray_ids"].numpy().astype(np.int64)
+        face = hits["primitive_ids"].numpy().astype(np.int64)
+        leaves = np.sign(np.einsum("ij,ij->i", face_normals[face], direction[ray]))
+        return np.bincount(ray, leaves, minlength=len(points))
+
+    ahead, behind = depth(normals) > 0.5, depth(-normals) > 0.5
+    turned = np.where((ahead & ~behind)[:, None], -normals, normals)
+    return ~(ahead & behind), turned
+
+
 def load_model(path: Path | str, *, scale: float = 1.0, sample_count: int = 20000) -> LoadedModel:
     """Read a mesh or a cloud; InputError with the reason when it cannot be used."""
     import open3d as o3d
@@ -87,6 +121,10 @@ def load_model(path: Path | str, *, scale: float = 1.0, sample_count: int = 2000
             points, normals, sampled_colours = sample_surface(
                 vertices, triangles, count=sample_count, vertex_colours=colours
             )
+            outside, normals = outer_surface(vertices, triangles, points, normals)
+            if outside.any():  # (all inside: a mesh wound at random; kept whole)
+                points, normals = points[outside], normals[outside]
+                sampled_colours = None if sampled_colours is None else sampled_colours[outside]
             return LoadedModel(points, normals, sampled_colours, vertices.astype(np.float32), triangles)
     if suffix not in CLOUD_SUFFIXES:
         raise InputError(f"cannot read {path}: no triangles in it")
