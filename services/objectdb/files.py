@@ -16,7 +16,7 @@ import numpy as np
 from telepick.errors import InputError
 from telepick.messages import ObjectTemplate
 
-__all__ = ["LoadedModel", "load_model", "sample_surface", "outer_surface", "template_from_file", "write_template"]
+__all__ = ["LoadedModel", "load_model", "outer_surface", "sample_surface", "template_from_file", "write_template"]
 
 MESH_SUFFIXES = {".ply", ".stl", ".obj", ".off", ".glb", ".gltf"}
 CLOUD_SUFFIXES = {".ply", ".pcd", ".xyz", ".xyzn", ".xyzrgb", ".pts"}
