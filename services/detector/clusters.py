@@ -39,6 +39,7 @@ __all__ = [
     "Segment",
     "axis_rotations",
     "batched_icp",
+    "climb_on_occupancy",
     "facing_centres",
     "hull_points",
     "initial_poses",
@@ -445,6 +446,43 @@ def occupancy(points: np.ndarray, cell_m: float, reach_m: float) -> tuple[np.nda
     empty = np.ones(shape, bool)
     empty[tuple(((points - low) / cell_m).astype(int).T)] = False
     return np.clip(1.0 - distance_transform_edt(empty) * (cell_m / reach_m), 0.0, None), low
+
+
+def climb_on_occupancy(
+    rotations: np.ndarray, translations: np.ndarray, points: np.ndarray, normals: np.ndarray | None,
+    grid: tuple[np.ndarray, np.ndarray], *, up: np.ndarray, centre: np.ndarray, cell_m: float,
+    turn_rad: float, shift_m: float, rounds: int, towards: np.ndarray | None = None, sample: int = 0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Resting poses (``rotations`` (K, 3, 3), ``translations`` (K, 3)) each moved uphill on
+    :func:`occupancy_support`: per round, the best of a turn either way about ``up`` through the
+    model's ``centre`` and a shift either way along each of the plane's axes, if it gains; the
+    steps halve every second round. A coarse grid of starts leaves the nearest a few mm and
+    degrees off a part, where it ranks below poses that straddle two; climbed, it outranks
+    them. Returns the rotations, translations and their supports."""
+    frame = _rotation_to(np.array([0.0, 0.0, 1.0]), up)
+    along = frame[:, :2].T  # the plane's two axes
+    rotations, translations = rotations.copy(), translations.copy()
+
+    def score(r: np.ndarray, t: np.ndarray) -> np.ndarray:
+        return occupancy_support(r, t[None], points, normals, grid, cell_m=cell_m, towards=towards, sample=sample)[0]
+
+    best = score(rotations, translations)
+    for k in range(rounds):
+        step = 0.5 ** (k // 2)
+        about_up = frame @ _yaw(np.array([turn_rad, -turn_rad]) * step) @ frame.T  # (2, 3, 3)
+        turned = np.einsum("nij,kjl->nkil", about_up, rotations)
+        held = rotations @ centre + translations  # the model's centre stays where it is
+        moved_r = np.concatenate([turned, np.broadcast_to(rotations, (4, *rotations.shape))])
+        moved_t = np.concatenate([
+            held[None] - turned @ centre,
+            translations[None] + (np.r_[along, -along] * shift_m * step)[:, None, :],
+        ])  # fmt: skip
+        gains = score(moved_r.reshape(-1, 3, 3), moved_t.reshape(-1, 3)).reshape(len(moved_r), -1)
+        pick = gains.argmax(axis=0)
+        rows = np.flatnonzero(gains[pick, np.arange(len(pick))] > best)
+        rotations[rows], translations[rows] = moved_r[pick[rows], rows], moved_t[pick[rows], rows]
+        best[rows] = gains[pick[rows], rows]
+    return rotations, translations, best
 
 
 def occupancy_support(

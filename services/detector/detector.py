@@ -61,6 +61,7 @@ from .clusters import (
     NearestGrid,
     Segment,
     batched_icp,
+    climb_on_occupancy,
     hull_points,
     initial_poses,
     occupancy,
@@ -755,6 +756,12 @@ class Detector:
         largest = c.cluster_extent_factor * template.diameter_m
         apart = 0.25 * template.diameter_m
         taken = np.array([f.scene_from_model[:3, 3] for f in known]).reshape(-1, 3)
+
+        def away(poses: np.ndarray) -> np.ndarray:  # from what the other generators found
+            if not len(taken):
+                return poses
+            return poses[np.linalg.norm(poses[:, None, :3, 3] - taken[None], axis=2).min(axis=1) > apart]
+
         points, normals = self._facing_points(template)
         up = scene.plane[:3]
         found: list[Found] = []
@@ -781,8 +788,15 @@ class Detector:
             seed_of, rotation_of = np.unravel_index(np.argsort(-support, axis=None, kind="stable"), support.shape)
             poses = np.tile(np.eye(4), (len(seed_of), 1, 1))
             poses[:, :3, :3], poses[:, :3, 3] = rotations[rotation_of], translations[seed_of, rotation_of]
-            if len(taken):
-                poses = poses[np.linalg.norm(poses[:, None, :3, 3] - taken[None], axis=2).min(axis=1) > apart]
+            poses = away(poses)
+            if c.packed_climb and len(poses):
+                top = poses[: c.packed_climb]
+                top[:, :3, :3], top[:, :3, 3], gained = climb_on_occupancy(
+                    top[:, :3, :3], top[:, :3, 3], points, normals, grid, up=up, centre=template.points.mean(axis=0),
+                    cell_m=c.packed_cell_m, turn_rad=np.pi / c.cluster_yaws, shift_m=c.packed_seed_spacing_m / 2,
+                    rounds=c.packed_climb_rounds, towards=towards, sample=c.packed_climb_sample,
+                )  # fmt: skip
+                poses = away(top[np.argsort(-gained, kind="stable")])
             for pose in _distinct(poses, c.packed_refine, apart, turn_deg=c.packed_distinct_deg):
                 instance = self._verify(scene, template, self._refine_onto_scene(scene, template, pose))
                 if instance is None or instance.seen < c.packed_min_seen:

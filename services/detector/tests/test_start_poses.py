@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from telepick.detector.clusters import (
+    climb_on_occupancy,
     facing_centres,
     initial_poses,
     occupancy,
@@ -122,3 +123,25 @@ def test_occupancy_support_ranks_the_true_pose_of_packed_boxes_first(box_surface
     s, r = np.unravel_index(np.argmax(support), support.shape)
     assert np.linalg.norm(translations[s, r] - centres[0]) < 0.01
     assert np.allclose(np.abs(rotations[r] @ [1.0, 0.0, 0.0]), [1.0, 0.0, 0.0], atol=0.02)  # long side along x
+def test_a_start_off_a_packed_box_climbs_onto_it(box_surface) -> None:
+    """The same three boxes: a start 12 deg turned and 7 mm off the first box (where the coarse
+    grid leaves its nearest) ends within 2 deg and 1.5 mm of it, and a start on it stays."""
+    rng = np.random.default_rng(0)
+    sizes = [np.array([0.06, 0.04, 0.03]), np.array([0.03, 0.03, 0.05]), np.array([0.05, 0.05, 0.02])]
+    centres = [np.array([0.0, 0.0, 0.015]), np.array([0.047, 0.005, 0.025]), np.array([-0.057, -0.005, 0.01])]
+    scene = np.vstack([box_surface(size, 0.004)[0] + centre for size, centre in zip(sizes, centres, strict=True)])
+    scene = scene[scene[:, 2] > 0.001] + rng.normal(0, 0.001, (np.count_nonzero(scene[:, 2] > 0.001), 3))
+    model, normals = box_surface(sizes[0], 0.004)
+    turn = np.deg2rad(12.0)
+    off = np.array([[np.cos(turn), -np.sin(turn), 0.0], [np.sin(turn), np.cos(turn), 0.0], [0.0, 0.0, 1.0]])
+    starts = np.stack([off, np.eye(3)]), np.stack([centres[0] + [0.005, -0.005, 0.0], centres[0]])
+    rotations, translations, support = climb_on_occupancy(
+        *starts, model, normals, occupancy(scene, 0.003, 0.005), up=np.array([0.0, 0.0, 1.0]), centre=np.zeros(3),
+        cell_m=0.003, turn_rad=np.pi / 12, shift_m=0.0075, rounds=6,
+    )  # fmt: skip
+    for rotation, translation in zip(rotations, translations, strict=True):
+        assert np.linalg.norm(translation - centres[0]) < 0.0015
+        assert np.degrees(np.arccos(np.clip((np.trace(rotation) - 1) / 2, -1, 1))) < 2.0
+    assert support[0] > occupancy_support(off[None], starts[1][None, :1], model, normals, occupancy(scene, 0.003, 0.005), cell_m=0.003)[0, 0]
+
+
