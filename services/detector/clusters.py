@@ -458,13 +458,19 @@ def climb_on_occupancy(
     model's ``centre`` and a shift either way along each of the plane's axes, if it gains; the
     steps halve every second round. A coarse grid of starts leaves the nearest a few mm and
     degrees off a part, where it ranks below poses that straddle two; climbed, it outranks
-    them. Returns the rotations, translations and their supports."""
+    them. Scored on about ``sample`` facing points. Returns the rotations, translations and their
+    supports."""
     frame = _rotation_to(np.array([0.0, 0.0, 1.0]), up)
     along = frame[:, :2].T  # the plane's two axes
     rotations, translations = rotations.copy(), translations.copy()
+    if 0 < sample and 2 * sample < len(points):
+        # One fixed draw for every pose and move (about half of it faces the sensor): drawing
+        # per rotation, as a ranking of a few rotations does, would sort all points per move.
+        pick = np.random.default_rng(0).permutation(len(points))[: 2 * sample]
+        points, normals = points[pick], None if normals is None else normals[pick]
 
     def score(r: np.ndarray, t: np.ndarray) -> np.ndarray:
-        return occupancy_support(r, t[None], points, normals, grid, cell_m=cell_m, towards=towards, sample=sample)[0]
+        return occupancy_support(r, t[None], points, normals, grid, cell_m=cell_m, towards=towards)[0]
 
     best = score(rotations, translations)
     for k in range(rounds):

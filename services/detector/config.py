@@ -278,12 +278,12 @@ class DetectionConfig(_Section):
     )
     packed_sample: int = Field(default=48, ge=1, description="Facing model points each packed pose is ranked on")
     packed_climb: int = Field(
-        default=64, ge=0,
+        default=32, ge=0,
         description="The best packed poses (away from known instances) climbed on the grid, turned and shifted by "
         "up to half its steps, before the distinct ones are picked (0: none)",
     )
     packed_climb_rounds: int = Field(default=6, ge=0, description="Rounds of that climb (the steps halve every second)")
-    packed_climb_sample: int = Field(default=120, ge=1, description="Facing model points each climbed pose is scored on")
+    packed_climb_sample: int = Field(default=60, ge=1, description="Facing model points each climbed pose is scored on")
     packed_refine: int = Field(default=3, ge=0, description="Best distinct packed poses refined per cluster")
     packed_min_seen: float = Field(
         default=0.45, ge=0, le=1,
