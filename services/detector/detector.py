@@ -746,10 +746,11 @@ class Detector:
     def _packed_instances(self, scene: PreparedScene, template: PreparedTemplate, known: list[Found]) -> list[Found]:
         """The third generator, for parts that touch: on each cluster too large for the template,
         the template resting on the support (each face, ``cluster_yaws`` turns) over seeds
-        ``packed_seed_spacing_m`` apart, ranked by :func:`occupancy_support`. The best
-        ``packed_refine`` that differ (and lie away from the ``known`` instances, which the
-        other generators found) are fitted onto the scene, verified, and fitted at last on the
-        scene points they explain."""
+        ``packed_seed_spacing_m`` apart, ranked by :func:`occupancy_support`; the best
+        ``packed_climb`` climb that grid (:func:`climb_on_occupancy`). The best ``packed_refine``
+        that differ (and lie away from the ``known`` instances, which the other generators
+        found) are fitted onto the scene, verified, and fitted at last on the scene points they
+        explain."""
         c = self.config
         if scene.plane is None or template.rests is None or not len(template.rests) or c.packed_refine == 0:
             return []
