@@ -106,42 +106,47 @@ def test_resting_poses_stand_the_part_on_the_plane_over_each_seed(box_surface) -
             assert np.linalg.norm(offset - (offset @ up) * up) < 1e-9
 
 
-def test_occupancy_support_ranks_the_true_pose_of_packed_boxes_first(box_surface) -> None:
-    """Three boxes side by side, 2 mm apart: of the resting poses of one of them over a 1 cm
-    seed grid, the best by occupancy support lies within a seed step and a yaw step of it."""
+def _packed_boxes(box_surface) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Three boxes side by side on the plane z = 0, 2 mm apart, sampled with 1 mm of noise:
+    (scene points, the first box's model points and normals, its centre)."""
     rng = np.random.default_rng(0)
     sizes = [np.array([0.06, 0.04, 0.03]), np.array([0.03, 0.03, 0.05]), np.array([0.05, 0.05, 0.02])]
     centres = [np.array([0.0, 0.0, 0.015]), np.array([0.047, 0.005, 0.025]), np.array([-0.057, -0.005, 0.01])]
     scene = np.vstack([box_surface(size, 0.004)[0] + centre for size, centre in zip(sizes, centres, strict=True)])
     scene = scene[scene[:, 2] > 0.001] + rng.normal(0, 0.001, (np.count_nonzero(scene[:, 2] > 0.001), 3))
     model, normals = box_surface(sizes[0], 0.004)
+    return scene, model, normals, centres[0]
+
+
+def test_occupancy_support_ranks_the_true_pose_of_packed_boxes_first(box_surface) -> None:
+    """Three boxes side by side, 2 mm apart: of the resting poses of one of them over a 1 cm
+    seed grid, the best by occupancy support lies within a seed step and a yaw step of it."""
+    scene, model, normals, centre = _packed_boxes(box_surface)
     plane = np.array([0.0, 0.0, 1.0, 0.0])
     grid = np.arange(-0.08, 0.08 + 1e-9, 0.01)
     seeds = np.c_[np.repeat(grid, len(grid)), np.tile(grid, len(grid)), np.zeros(len(grid) ** 2)] + [0.003, -0.004, 0]
     rotations, translations = resting_poses(seeds, np.zeros(3), model, rest_rotations(model), plane=plane, yaws=12)
     support = occupancy_support(rotations, translations, model, normals, occupancy(scene, 0.003, 0.005), cell_m=0.003)
     s, r = np.unravel_index(np.argmax(support), support.shape)
-    assert np.linalg.norm(translations[s, r] - centres[0]) < 0.01
+    assert np.linalg.norm(translations[s, r] - centre) < 0.01
     assert np.allclose(np.abs(rotations[r] @ [1.0, 0.0, 0.0]), [1.0, 0.0, 0.0], atol=0.02)  # long side along x
+
+
 def test_a_start_off_a_packed_box_climbs_onto_it(box_surface) -> None:
     """The same three boxes: a start 12 deg turned and 7 mm off the first box (where the coarse
     grid leaves its nearest) ends within 2 deg and 1.5 mm of it, and a start on it stays."""
-    rng = np.random.default_rng(0)
-    sizes = [np.array([0.06, 0.04, 0.03]), np.array([0.03, 0.03, 0.05]), np.array([0.05, 0.05, 0.02])]
-    centres = [np.array([0.0, 0.0, 0.015]), np.array([0.047, 0.005, 0.025]), np.array([-0.057, -0.005, 0.01])]
-    scene = np.vstack([box_surface(size, 0.004)[0] + centre for size, centre in zip(sizes, centres, strict=True)])
-    scene = scene[scene[:, 2] > 0.001] + rng.normal(0, 0.001, (np.count_nonzero(scene[:, 2] > 0.001), 3))
-    model, normals = box_surface(sizes[0], 0.004)
+    scene, model, normals, centre = _packed_boxes(box_surface)
+    grid = occupancy(scene, 0.003, 0.005)
     turn = np.deg2rad(12.0)
     off = np.array([[np.cos(turn), -np.sin(turn), 0.0], [np.sin(turn), np.cos(turn), 0.0], [0.0, 0.0, 1.0]])
-    starts = np.stack([off, np.eye(3)]), np.stack([centres[0] + [0.005, -0.005, 0.0], centres[0]])
+    starts = np.stack([off, np.eye(3)]), np.stack([centre + [0.005, -0.005, 0.0], centre])
     rotations, translations, support = climb_on_occupancy(
-        *starts, model, normals, occupancy(scene, 0.003, 0.005), up=np.array([0.0, 0.0, 1.0]), centre=np.zeros(3),
+        *starts, model, normals, grid, up=np.array([0.0, 0.0, 1.0]), centre=np.zeros(3),
         cell_m=0.003, turn_rad=np.pi / 12, shift_m=0.0075, rounds=6,
     )  # fmt: skip
     for rotation, translation in zip(rotations, translations, strict=True):
-        assert np.linalg.norm(translation - centres[0]) < 0.0015
+        assert np.linalg.norm(translation - centre) < 0.0015
         assert np.degrees(np.arccos(np.clip((np.trace(rotation) - 1) / 2, -1, 1))) < 2.0
-    assert support[0] > occupancy_support(off[None], starts[1][None, :1], model, normals, occupancy(scene, 0.003, 0.005), cell_m=0.003)[0, 0]
+    assert support[0] > occupancy_support(off[None], starts[1][None, :1], model, normals, grid, cell_m=0.003)[0, 0]
 
 
