@@ -389,10 +389,11 @@ class Detector:
                         above = np.count_nonzero(signed > c.plane_distance_m)
                     if below > above:
                         plane, signed = -plane, -signed
-                    support = cloud.points[inliers]
-                    (over,) = _over_outline(support, plane, cloud.points[signed > far])
+                    beyond, behind = _within_outline(
+                        cloud.points[inliers], plane, cloud.points[signed > far], cloud.points[signed < -far]
+                    )
                     # A table's sides hang at its edge; a part under a floating face lies within it.
-                    (under,) = _over_outline(support, plane, cloud.points[signed < -far], inset_m=c.support_edge_m)
+                    over, under = beyond > 0, behind > c.support_edge_m
                     if over.sum() < c.support_min_over * len(over) or under.sum() > c.support_max_below * over.sum():
                         break  # no table: a part's face (or faces lined up across parts), parts all round
                     first = plane
@@ -764,6 +765,7 @@ class Detector:
             return poses[np.linalg.norm(poses[:, None, :3, 3] - taken[None], axis=2).min(axis=1) > apart]
 
         points, normals = self._facing_points(template)
+        centre = template.points.mean(axis=0)
         up = scene.plane[:3]
         found: list[Found] = []
         for segment in self._segments(scene):
@@ -772,7 +774,7 @@ class Detector:
             cluster = scene.points[segment.members]
             seeds = cluster[grid_subsample(cluster - np.outer(cluster @ up, up), c.packed_seed_spacing_m)]
             rotations, translations = resting_poses(
-                seeds, template.points.mean(axis=0), self._hull(template), template.rests,
+                seeds, centre, self._hull(template), template.rests,
                 plane=scene.plane, yaws=c.cluster_yaws,
             )  # fmt: skip
             towards = None
@@ -793,7 +795,7 @@ class Detector:
             if c.packed_climb and len(poses):
                 top = poses[: c.packed_climb]
                 top[:, :3, :3], top[:, :3, 3], gained = climb_on_occupancy(
-                    top[:, :3, :3], top[:, :3, 3], points, normals, grid, up=up, centre=template.points.mean(axis=0),
+                    top[:, :3, :3], top[:, :3, 3], points, normals, grid, up=up, centre=centre,
                     cell_m=c.packed_cell_m, turn_rad=np.pi / c.cluster_yaws, shift_m=c.packed_seed_spacing_m / 2,
                     rounds=c.packed_climb_rounds, towards=towards, sample=c.packed_climb_sample,
                 )  # fmt: skip
@@ -1360,16 +1362,16 @@ def noise_exponent(points: np.ndarray, residuals: np.ndarray, viewpoint: np.ndar
     return float(np.clip(slope, 0.0, 3.0))
 
 
-def _over_outline(support: np.ndarray, plane: np.ndarray, *point_sets: np.ndarray, inset_m: float = 0.0) -> list[np.ndarray]:
-    """For each set of points, which project inside the outline (convex hull) of ``support`` on
-    ``plane``, at least ``inset_m`` in from its edge."""
+def _within_outline(support: np.ndarray, plane: np.ndarray, *point_sets: np.ndarray) -> list[np.ndarray]:
+    """For each set of points, how far each lies inside the outline (convex hull) of
+    ``support`` once projected on ``plane`` (negative: outside it)."""
     axes = np.column_stack(plane_axes(plane[:3]))  # two in-plane directions
     try:
         outline = ConvexHull(support @ axes)  # all of them: a sample's outline falls short of the edge
     except QhullError:  # the support's points on one line: nothing lies over them
-        return [np.zeros(len(points), bool) for points in point_sets]
+        return [np.full(len(points), -np.inf) for points in point_sets]
     edges = outline.equations  # unit outward normals: a point's signed distance to each edge
-    return [((points @ axes) @ edges[:, :2].T + edges[:, 2]).max(axis=1, initial=-np.inf) < -inset_m for points in point_sets]
+    return [-((points @ axes) @ edges[:, :2].T + edges[:, 2]).max(axis=1, initial=-np.inf) for points in point_sets]
 
 
 def _area_cells(points: np.ndarray, plane: np.ndarray, cell_m: float) -> int:

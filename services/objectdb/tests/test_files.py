@@ -17,13 +17,6 @@ def _write_obj(path: Path, vertices: np.ndarray, triangles: np.ndarray) -> Path:
     return path
 
 
-def load_mesh_arrays(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    import open3d as o3d
-
-    mesh = o3d.io.read_triangle_mesh(str(path))
-    return np.asarray(mesh.vertices), np.asarray(mesh.triangles)
-
-
 def _outward(points: np.ndarray, normals: np.ndarray, centre: np.ndarray) -> np.ndarray:
     return np.einsum("ij,ij->i", points - centre, normals) > 0
 
@@ -33,15 +26,15 @@ def test_faces_buried_inside_overlapping_bodies_are_not_template_surface(tmp_pat
     CAD bodies export): the samples on each box's faces inside the other are dropped, the rest
     are kept with their normals."""
     vertices, triangles = box_mesh((0.06, 0.06, 0.06))
-    moved = vertices + [0.03, 0.0, 0.0]
-    both = _write_obj(tmp_path / "both.obj", np.vstack([vertices, moved]), np.vstack([triangles, triangles + 8]))
+    two = np.vstack([vertices, vertices + [0.03, 0.0, 0.0]]), np.vstack([triangles, triangles + 8])
+    both = _write_obj(tmp_path / "both.obj", *two)
     model = load_model(both)
 
     def buried(points: np.ndarray) -> np.ndarray:  # on the faces at x = 0 and 0.03, off their rims
         on_face = (np.abs(points[:, 0]) < 1e-6) | (np.abs(points[:, 0] - 0.03) < 1e-6)
         return on_face & np.all(np.abs(points[:, 1:]) < 0.03 - 1e-4, axis=1)
 
-    assert buried(sample_surface(*load_mesh_arrays(both), count=20000)[0]).mean() > 0.15  # the premise: 2 of 12 faces
+    assert buried(sample_surface(*two, count=20000)[0]).mean() > 0.15  # the premise: 2 of 12 faces
     assert not buried(model.points).any()
     shell = np.abs(model.points[:, 0] - 0.015) > 0.045 - 1e-4  # the end faces at x = -0.03, 0.06
     assert np.count_nonzero(shell) > 0.1 * len(model.points)
