@@ -332,7 +332,9 @@ def test_operator_workflow_in_headless_chromium(twin: str, artifacts: Path, tmp_
                 part = next(b for b in world.bodies if b.mesh)
                 await page.get_by_role("button", name="Select", exact=True).click()
                 await _click_world(page, _top_centre(part))
-                await page.wait_for_selector("#select-form[open]", timeout=5_000)
+                # the click's ray cast and the form wait on a page thread that is also drawing the
+                # scan's last models in software GL: 5 s ran out in a clean-clone CI run on 2 cores
+                await page.wait_for_selector("#select-form[open]", timeout=30_000)
                 await page.fill("#sel-name", "selected_part")
                 await page.fill("#sel-material", "stainless steel")
                 await page.fill("#sel-colour", "grey")
@@ -397,7 +399,7 @@ def test_operator_workflow_in_headless_chromium(twin: str, artifacts: Path, tmp_
                 # object there.
                 target = _free_table_spot(console.cloud.points, held_body)
                 await _click_world(page, target)
-                await page.wait_for_function("window.telepick.state.target !== null", timeout=5_000)
+                await page.wait_for_function("window.telepick.state.target !== null", timeout=30_000)  # as the form
                 clicked = np.asarray(await page.evaluate("window.telepick.state.target"))
                 assert np.linalg.norm(clicked[:2] - target[:2]) < 0.03, (clicked, target)
                 await page.get_by_role("button", name="Place", exact=True).click()
