@@ -27,12 +27,14 @@ def _cmd_detect(args: argparse.Namespace) -> int:
 
     from .config import DetectorSettings
     from .offline import detect_files
+    from .template_cache import TemplateCache
 
     config = load_settings(DetectorSettings, args.config).detection
     if args.threshold is not None:
         config = config.model_copy(update={"max_squared_distance": args.threshold})
     viewpoint = None if args.viewpoint is None else np.asarray(args.viewpoint, dtype=float)
-    result = detect_files(args.scene, args.template, config=config, scale=args.scale, viewpoint=viewpoint)
+    cache = None if args.no_cache else TemplateCache(args.cache_dir)
+    result = detect_files(args.scene, args.template, config=config, scale=args.scale, viewpoint=viewpoint, cache=cache)
     text = json.dumps(result, indent=1)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -61,6 +63,9 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
                    help="where the scene was seen from (orients normals when the file has none)")
     p.add_argument("--threshold", type=float, help="squared descriptor distance for a correspondence (default 0.45)")
     p.add_argument("--config", type=Path, metavar="FILE", help="detector settings (YAML/JSON)")
+    p.add_argument("--cache-dir", type=Path, metavar="DIR",
+                   help="where prepared templates are kept between runs (default: $TELEPICK_CACHE/templates, else ~/.cache/telepick/templates)")
+    p.add_argument("--no-cache", action="store_true", help="prepare every template anew, keep nothing")
     p.set_defaults(func=_cmd_detect)
 
 

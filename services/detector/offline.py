@@ -12,6 +12,7 @@ with ``pose`` the row-major 4x4 ``scene_from_model``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -23,6 +24,7 @@ from telepick.errors import InputError
 
 from .config import DetectionConfig
 from .detector import Detector, Found
+from .template_cache import TemplateCache
 
 __all__ = ["detect_files", "detections_json", "file_scale", "read_scene"]
 
@@ -89,11 +91,14 @@ def detect_files(
     config: DetectionConfig | None = None,
     scale: float | None = None,
     viewpoint: np.ndarray | None = None,
+    cache: TemplateCache | None = None,
 ) -> dict:
     """Detect the templates (``(name, file)`` pairs) in the scene file; the JSON as a dict.
 
     ``scale``: metres per file unit; None infers it from the templates (:func:`file_scale`).
-    ``time_s`` covers template preparation and detection (not file reading).
+    ``cache``: where prepared templates are kept between runs (None: prepared every time).
+    ``time_s`` covers template preparation (or reading it from the cache) and detection (not
+    file reading).
     """
     from telepick.objectdb.files import load_model
 
@@ -108,13 +113,14 @@ def detect_files(
     points = points * scale
     viewpoint = None if viewpoint is None else np.asarray(viewpoint, dtype=float) * scale
     detector = Detector(config)
+    prepare = detector.prepare_template if cache is None else functools.partial(cache.prepare, detector)
     start = time.perf_counter()
     # The scene and the templates are prepared side by side on the detection's threads (their
     # array work lets go of the GIL: 1.8x on five templates); each comes out as on one thread.
     with ThreadPoolExecutor(max(1, detector.config.workers)) as pool:
         scene_job = pool.submit(detector.prepare_scene, points, colours=colours, normals=normals, viewpoint=viewpoint)
         jobs = [
-            pool.submit(detector.prepare_template, name, m.points * scale, normals=m.normals, colours=m.colours)
+            pool.submit(prepare, name, m.points * scale, normals=m.normals, colours=m.colours)
             for name, m in models
         ]
         prepared = [job.result() for job in jobs]

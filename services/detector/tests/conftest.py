@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -66,3 +67,33 @@ def ray_cast() -> Callable[..., tuple[np.ndarray, np.ndarray]]:
     """``ray_cast(world, eye, fov_deg=, center=, size=, noise=)``: a pinhole sensor's view of an
     Open3D ray-casting scene (points, normals towards the sensor)."""
     return _ray_cast
+
+
+@pytest.fixture
+def part_scene(tmp_path: Path) -> tuple[Path, np.ndarray]:
+    """One T-LESS part (sampled anew, with noise) at a known pose, written as PLY: ``(file,
+    scene_from_model)``."""
+    import open3d as o3d
+    from scipy.spatial.transform import Rotation
+
+    from telepick.objectdb.files import sample_surface
+    from telepick.robot.assets import asset_path, object_catalogue, read_mesh
+
+    vertices, triangles = read_mesh(asset_path(object_catalogue()["tless_obj_06"]))
+    points, _, _ = sample_surface(vertices, triangles, count=30000, seed=100)
+    pose = np.eye(4)
+    # A pose the pipeline is known to recover (on isolated parts it finds about half of random
+    # poses today: the frames at Harris corners are the weak stage), so this guards regressions.
+    pose[:3, :3] = Rotation.random(random_state=50).as_matrix()
+    pose[:3, 3] = [0.1, 0.0, 0.5]
+    cloud = points @ pose[:3, :3].T + pose[:3, 3]
+    cloud += np.random.default_rng(0).normal(0, 3e-4, cloud.shape)
+    path = tmp_path / "scene.ply"
+    o3d.io.write_point_cloud(str(path), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud)))
+    return path, pose
+
+
+@pytest.fixture(autouse=True)
+def _template_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``telepick detect`` keeps prepared templates in the test's own folder, not the user's."""
+    monkeypatch.setenv("TELEPICK_CACHE", str(tmp_path / "cache"))

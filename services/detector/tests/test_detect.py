@@ -7,33 +7,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from telepick.cli import main as telepick
-from telepick.objectdb.files import sample_surface
 from telepick.robot.assets import asset_path, object_catalogue, read_mesh
 
-
-def _scene(tmp_path: Path) -> tuple[Path, np.ndarray]:
-    """One T-LESS part (sampled anew, with noise) at a known pose, written as PLY."""
-    import open3d as o3d
-
-    vertices, triangles = read_mesh(asset_path(object_catalogue()["tless_obj_06"]))
-    points, _, _ = sample_surface(vertices, triangles, count=30000, seed=100)
-    pose = np.eye(4)
-    # A pose the pipeline is known to recover (on isolated parts it finds about half of random
-    # poses today: the frames at Harris corners are the weak stage), so this guards regressions.
-    pose[:3, :3] = Rotation.random(random_state=50).as_matrix()
-    pose[:3, 3] = [0.1, 0.0, 0.5]
-    cloud = points @ pose[:3, :3].T + pose[:3, 3]
-    cloud += np.random.default_rng(0).normal(0, 3e-4, cloud.shape)
-    path = tmp_path / "scene.ply"
-    o3d.io.write_point_cloud(str(path), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud)))
-    return path, pose
+PartScene = tuple[Path, np.ndarray]
 
 
-def test_detect_finds_a_known_pose_and_writes_the_issues_json(tmp_path: Path) -> None:
-    scene, truth = _scene(tmp_path)
+def test_detect_finds_a_known_pose_and_writes_the_issues_json(tmp_path: Path, part_scene: PartScene) -> None:
+    scene, truth = part_scene
     out = tmp_path / "detections.json"
     mesh = asset_path(object_catalogue()["tless_obj_06"])
     assert telepick(["detect", str(scene), "--template", f"part={mesh}", "--out", str(out)]) == 0
@@ -54,12 +36,12 @@ def test_detect_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[
         telepick(["detect", "scene.ply", "--template", "no-equals-sign"])
 
 
-def test_detect_files_prepares_side_by_side_as_on_one_thread(tmp_path: Path) -> None:
+def test_detect_files_prepares_side_by_side_as_on_one_thread(part_scene: PartScene) -> None:
     """Scene and templates prepared on two threads give the detections one thread gives."""
     from telepick.detector.config import DetectionConfig
     from telepick.detector.offline import detect_files
 
-    scene, _ = _scene(tmp_path)
+    scene, _ = part_scene
     catalogue = object_catalogue()
     templates = [(name, asset_path(catalogue[name])) for name in ("tless_obj_06", "tless_obj_25", "tless_obj_04")]
     one = detect_files(scene, templates, config=DetectionConfig(workers=1))
@@ -67,7 +49,7 @@ def test_detect_files_prepares_side_by_side_as_on_one_thread(tmp_path: Path) -> 
     assert one["detections"] and one["detections"] == two["detections"]
 
 
-def test_detect_takes_millimetre_files_for_millimetres(tmp_path: Path) -> None:
+def test_detect_takes_millimetre_files_for_millimetres(tmp_path: Path, part_scene: PartScene) -> None:
     """Scene and mesh in millimetres (as CAD and BOP files are), no --scale: the same pose,
     in the files' units."""
     import open3d as o3d
@@ -76,7 +58,7 @@ def test_detect_takes_millimetre_files_for_millimetres(tmp_path: Path) -> None:
 
     assert file_scale([np.array([0.06, 0.04, 0.03])]) == 1.0
     assert file_scale([np.array([60.0, 40.0, 30.0])]) == 0.001
-    scene, truth = _scene(tmp_path)
+    scene, truth = part_scene
     cloud = o3d.io.read_point_cloud(str(scene))
     cloud.scale(1000.0, center=(0.0, 0.0, 0.0))
     o3d.io.write_point_cloud(str(tmp_path / "scene_mm.ply"), cloud)
