@@ -63,9 +63,10 @@ class DetectionConfig(_Section):
         "else no plane is removed",
     )
     support_edge_m: float = Field(
-        default=0.005, ge=0,
+        default=0.008, ge=0,
         description="... counting only what lies this far in from the outline's edge: a table's sides, seen past "
-        "its rim, hang below it within 2 mm of it (parts under a floating face: 6-40 mm in)",
+        "its rim, hang below it within 2 mm of it in a view, and up to 6 mm in a fused scan seen from all round "
+        "(its noisy top reaches past the edge; parts under a floating face: 6-40 mm in)",
     )
     plane_sample: int = Field(default=8000, ge=0, description="Plane candidates scored on this many points (0: all)")
     max_planes: int = Field(default=3, ge=1, description="Support planes removed (later ones parallel to the first)")
@@ -290,6 +291,11 @@ class DetectionConfig(_Section):
         description="A packed pose's instance explains at least this share of what the sensor could see of it (of "
         "the model, fused): it is tried where other parts stand, which support a wrong one in part (parts found "
         "so in the test scenes: 0.57-0.95; wrong ones: 0.23-0.36)",
+    )
+    packed_turns: int = Field(
+        default=2, ge=1,
+        description="Each refined packed pose is also tried turned about the support's normal by 1/this of a turn, "
+        "and its multiples (1: not): the occupancy ranks a part turned half round about as high",
     )
     packed_distinct_deg: float = Field(default=60.0, gt=0, description="Packed poses this much turned are distinct")
     packed_refine_thresholds_m: list[float] = Field(

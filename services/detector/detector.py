@@ -22,8 +22,9 @@ scene; ``Detector.detect`` then runs, for each template::
                      close clusters and on a cluster's pieces, see clusters.segments); on a
                      cluster too large for the template (parts that touch) a third generator
                      rests the template on the support over a grid of seeds and yaws, ranks
-                     the poses by a graded occupancy of the cluster, and fits the best onto the
-                     scene (model -> scene), then on the points they explain
+                     the poses by a graded occupancy of the cluster, and fits the best (and
+                     each turned half round) onto the scene (model -> scene), then on the
+                     points they explain
     verification     enough of the model supported, tight fit, no scene points inside the model
     near-symmetries  each kept instance's poses turned by the template's near-symmetries (a
                      face flipped, a quarter turn: what a noisy view confuses) are refined and
@@ -751,7 +752,9 @@ class Detector:
         ``packed_climb`` climb that grid (:func:`climb_on_occupancy`). The best ``packed_refine``
         that differ (and lie away from the ``known`` instances, which the other generators
         found) are fitted onto the scene, verified, and fitted at last on the scene points they
-        explain."""
+        explain; each also turned about the support's normal by the multiples of 1/``packed_turns``
+        of a turn (the grid ranks a part turned half round about as high: it fills much the same
+        cells), the best of those staying."""
         c = self.config
         if scene.plane is None or template.rests is None or not len(template.rests) or c.packed_refine == 0:
             return []
@@ -800,16 +803,21 @@ class Detector:
                     rounds=c.packed_climb_rounds, towards=towards, sample=c.packed_climb_sample,
                 )  # fmt: skip
                 poses = away(top[np.argsort(-gained, kind="stable")])
-            for pose in _distinct(poses, c.packed_refine, apart, turn_deg=c.packed_distinct_deg):
-                instance = self._verify(scene, template, self._refine_onto_scene(scene, template, pose))
-                if instance is None or instance.seen < c.packed_min_seen:
-                    continue
-                own = Segment(instance.support, 0.0, frozenset({-1}), segment.key)
-                pose = self._refine_on_segment(scene, template, instance.scene_from_model, own)
-                polished = self._verify(scene, template, pose)
-                if polished is not None and polished.seen >= c.packed_min_seen and self._choice(polished) > self._choice(instance):
-                    instance = polished
-                found.append(instance)
+            for start in _distinct(poses, c.packed_refine, apart, turn_deg=c.packed_distinct_deg):
+                best: Found | None = None
+                for pose in _turned_about(start, up, centre, c.packed_turns):
+                    instance = self._verify(scene, template, self._refine_onto_scene(scene, template, pose))
+                    if instance is None or instance.seen < c.packed_min_seen:
+                        continue
+                    own = Segment(instance.support, 0.0, frozenset({-1}), segment.key)
+                    pose = self._refine_on_segment(scene, template, instance.scene_from_model, own)
+                    polished = self._verify(scene, template, pose)
+                    if polished is not None and polished.seen >= c.packed_min_seen and self._choice(polished) > self._choice(instance):
+                        instance = polished
+                    if best is None or self._choice(instance) > self._choice(best):
+                        best = instance
+                if best is not None:
+                    found.append(best)
         return found
 
     def _merit(self, found: Found) -> float:
@@ -1322,6 +1330,21 @@ def near_symmetries(points: np.ndarray, tree: cKDTree, factor: float, count: int
         out[i, :3, :3] = rotation
         out[i, :3, 3] = centre - rotation @ centre
     return out[np.argsort(spread, kind="stable")][:count]
+
+
+def _turned_about(pose: np.ndarray, up: np.ndarray, centre: np.ndarray, turns: int) -> list[np.ndarray]:
+    """``pose`` and, for ``turns`` > 1, it turned about ``up`` (scene frame) through the posed
+    model ``centre`` by each multiple of 1/``turns`` of a turn."""
+    out = [pose]
+    k = np.array([[0, -up[2], up[1]], [up[2], 0, -up[0]], [-up[1], up[0], 0]])
+    at = pose[:3, :3] @ centre + pose[:3, 3]
+    for i in range(1, turns):
+        angle = 2 * np.pi * i / turns
+        turn = np.eye(4)
+        turn[:3, :3] = np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+        turn[:3, 3] = at - turn[:3, :3] @ at
+        out.append(turn @ pose)
+    return out
 
 
 def _distinct(poses: np.ndarray, count: int, apart_m: float, turn_deg: float = 18.2) -> list[np.ndarray]:

@@ -225,6 +225,38 @@ def test_a_table_whose_sides_are_seen_is_still_the_support(box_surface) -> None:
     assert at_the_edge.plane is None
 
 
+def test_a_fused_scan_of_a_table_seen_from_all_round_is_still_the_support(ray_cast) -> None:
+    """A 60 x 50 x 2 cm table slab with three boxes on it, seen from four sides and merged: every
+    side of the slab is seen, and the noisy top reaches past its edge, so the sides' points lie a
+    few mm inside the top's outline. They are still its edge (``support_edge_m``, 8 mm): the
+    table is cut away and the boxes kept. At 5 mm they made it no support."""
+    import open3d as o3d
+
+    from telepick.detector.config import DetectionConfig
+    from telepick.detector.detector import Detector
+
+    world = o3d.t.geometry.RaycastingScene()
+    boxes = [((0.6, 0.5, 0.02), (0.0, 0.0, -0.01))]
+    boxes += [((0.05, 0.04, 0.03), (x, y, 0.015)) for x, y in ((-0.06, 0.0), (0.05, 0.04), (0.02, -0.07))]
+    for size, centre in boxes:
+        box = o3d.geometry.TriangleMesh.create_box(*size).translate(np.asarray(centre) - np.asarray(size) / 2)
+        world.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(box))
+    rng = np.random.default_rng(3)
+    views = []
+    for azimuth in np.radians([20.0, 110.0, 200.0, 290.0]):  # 0.7 m away, 37 deg up; 2 mm along each ray
+        eye = 0.7 * np.array([np.cos(0.65) * np.cos(azimuth), np.cos(0.65) * np.sin(azimuth), np.sin(0.65)])
+        views.append(ray_cast(world, eye, noise=lambda t: rng.normal(0, 0.002, t.shape))[0])
+    merged = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.vstack(views))).voxel_down_sample(0.002)
+    points = np.asarray(merged.points)
+    checked = DetectionConfig(visibility=False, cluster_hypotheses=False)
+    scene = Detector(checked).prepare_scene(points)
+    assert scene.plane is not None and abs(scene.plane[2]) > 0.99
+    standing = points[points[:, 2] > 2 * checked.plane_distance_m]
+    assert np.mean(cKDTree(scene.points).query(standing)[0] < 0.005) > 0.95  # the boxes all kept
+    assert np.mean(scene.points[:, 2] > 0.0) > 0.99  # and next to nothing of the table
+    assert Detector(checked.model_copy(update={"support_edge_m": 0.005})).prepare_scene(points).plane is None
+
+
 def test_a_larger_template_laid_on_a_part_loses_to_the_parts_own(box_surface, ray_cast) -> None:
     """A 6 x 4 x 3 cm box beside a drum it touches (one cluster, two objects), one noisy view.
     A box 10 % larger, laid on it, explains more model points (support) than the box's own

@@ -150,3 +150,61 @@ def test_a_start_off_a_packed_box_climbs_onto_it(box_surface) -> None:
     assert support[0] > occupancy_support(off[None], starts[1][None, :1], model, normals, grid, cell_m=0.003)[0, 0]
 
 
+
+
+def test_a_packed_start_half_a_turn_round_is_tried_turned_back(box_surface, ray_cast, monkeypatch) -> None:
+    """An L-shaped part (a riser at one end) touching a drum, one noisy view: the occupancy
+    ranks a part turned half round about as high as the true one (it fills much the same
+    cells), so the packed generator refines each start turned back too. Given only the
+    half-turned start, it finds the part (within 2 mm and 2 deg) with ``packed_turns`` 2, not
+    with 1."""
+    import open3d as o3d
+
+    from telepick.detector import detector as module
+    from telepick.detector.config import DetectionConfig
+    from telepick.detector.detector import Detector
+
+    base, riser = np.array([0.08, 0.04, 0.02]), np.array([0.02, 0.04, 0.03])
+    riser_at = np.array([0.03, 0.0, 0.025])  # its centre, in the part's frame (base centred at z 0.01)
+    world = o3d.t.geometry.RaycastingScene()
+    for size, centre in (((0.5, 0.5, 0.02), (0.0, 0.0, -0.01)), (base, (0.0, 0.0, 0.01)), (riser, riser_at)):
+        box = o3d.geometry.TriangleMesh.create_box(*size).translate(np.asarray(centre) - np.asarray(size) / 2)
+        world.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(box))
+    drum = o3d.geometry.TriangleMesh.create_cylinder(0.025, 0.05, 48).translate([0.0, 0.047, 0.025])
+    world.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(drum))
+    rng = np.random.default_rng(0)
+    points, normals = ray_cast(world, np.array([0.35, -0.25, 0.4]), noise=lambda t: rng.normal(0, 0.001, t.shape))
+    # The part's outer surface: each box's samples outside the other.
+    a, a_normals = box_surface(base, 0.002)
+    a += [0.0, 0.0, 0.01]
+    b, b_normals = box_surface(riser, 0.002)
+    b += riser_at
+    keep_a = np.any(np.abs(a - riser_at) > riser / 2 - 1e-9, axis=1)
+    keep_b = np.any(np.abs(b - [0.0, 0.0, 0.01]) > base / 2 - 1e-9, axis=1)
+    model = np.vstack([a[keep_a], b[keep_b]])
+    model_normals = np.vstack([a_normals[keep_a], b_normals[keep_b]])
+    truth = np.eye(4)
+    half = np.diag([-1.0, -1.0, 1.0, 1.0])  # half a turn about the vertical through the part's centre
+    centre = model.mean(axis=0)
+    half[:2, 3] = 2 * centre[:2]
+    start = half @ truth
+
+    def found_near_truth(turns: int) -> list:
+        detector = Detector(DetectionConfig(packed_turns=turns))
+        scene = detector.prepare_scene(points, normals=normals)
+        template = detector.prepare_template("L", model, normals=model_normals)
+        out = []
+        for instance in detector._packed_instances(scene, template, []):
+            pose = instance.scene_from_model
+            turned = np.degrees(np.arccos(np.clip((np.trace(pose[:3, :3].T @ truth[:3, :3]) - 1) / 2, -1, 1)))
+            if np.linalg.norm(pose[:3, 3] - truth[:3, 3]) < 0.002 and turned < 2.0:
+                out.append(instance)
+        return out
+
+    def only_the_turned_start(rotations, translations, *args, **kwargs):  # noqa: ANN001, ANN202
+        count = len(rotations)
+        return np.repeat(start[None, :3, :3], count, 0), np.repeat(start[None, :3, 3], count, 0), np.ones(count)
+
+    monkeypatch.setattr(module, "climb_on_occupancy", only_the_turned_start)
+    assert found_near_truth(2)
+    assert not found_near_truth(1)
