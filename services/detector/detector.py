@@ -697,8 +697,11 @@ class Detector:
             members = segment.members
             if segment.extent > largest or len(members) < c.min_inliers // 2:
                 continue
-            if -1 in segment.labels and every[max(segment.labels)].extent <= largest:
-                continue  # a piece of a cluster that is tried whole
+            if (
+                -1 in segment.labels and every[max(segment.labels)].extent <= largest
+                and covered.get(max(segment.labels), 0.0) >= c.alternative_min_coverage
+            ):
+                continue  # a piece of a cluster that this template explains whole
             if len(segment.labels) > 1 and -1 not in segment.labels and any(
                 covered.get(label, 0.0) >= c.alternative_min_coverage for label in segment.labels
             ):

@@ -208,3 +208,58 @@ def test_a_packed_start_half_a_turn_round_is_tried_turned_back(box_surface, ray_
     monkeypatch.setattr(module, "climb_on_occupancy", only_the_turned_start)
     assert found_near_truth(2)
     assert not found_near_truth(1)
+
+
+def test_a_cluster_explained_only_in_part_has_its_pieces_tried(box_surface, ray_cast, monkeypatch) -> None:
+    """A box and a cube 8 mm from it are one cluster at the cluster radius, and small enough for
+    the box's template to take it for one object. The box explains only part of it, so the
+    cluster's pieces (the box's, the cube's) are tried as well; a cluster the box explains
+    whole (the box alone, cut in two halves as its pieces) has them left out."""
+    import open3d as o3d
+
+    from telepick.detector.clusters import Segment
+    from telepick.detector.detector import Detector
+
+    size = np.array([0.08, 0.05, 0.03])
+
+    def scene_of(with_cube: bool):  # noqa: ANN202
+        world = o3d.t.geometry.RaycastingScene()
+        shapes = [o3d.geometry.TriangleMesh.create_box(0.5, 0.5, 0.02).translate([-0.25, -0.25, -0.02]),
+                  o3d.geometry.TriangleMesh.create_box(*size).translate(-size / 2 + [0, 0, size[2] / 2])]
+        if with_cube:
+            shapes.append(o3d.geometry.TriangleMesh.create_box(0.03, 0.03, 0.03).translate([0.048, -0.015, 0.0]))
+        for shape in shapes:
+            world.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(shape))
+        rng = np.random.default_rng(0)
+        points, normals = ray_cast(world, np.array([0.3, -0.2, 0.45]), noise=lambda t: rng.normal(0, 0.001, t.shape))
+        return detector.prepare_scene(points, normals=normals)
+
+    detector = Detector()
+    surface, outward = box_surface(size, 0.002)
+    template = detector.prepare_template("box", surface, normals=outward)
+    largest = detector.config.cluster_extent_factor * template.diameter_m
+    tried: dict[bool, list[frozenset[int]]] = {}
+    refine = Detector._refine_on_segment
+    for with_cube in (True, False):
+        scene = scene_of(with_cube)
+        [label] = np.unique(scene.labels[scene.labels >= 0])
+        whole = np.flatnonzero(scene.labels == label)
+        x = scene.points[whole, 0]
+        cut = 0.044 if with_cube else 0.0  # between the box and the cube, or through the box
+        pieces = [Segment(whole[side], 0.05, frozenset({int(label), -1}), 1 + i) for i, side in enumerate((x < cut, x >= cut))]
+        segments = [Segment(whole, 0.9 * largest, frozenset({int(label)}), 0), *pieces]
+        calls: list[frozenset[int]] = []
+        tried[with_cube] = calls
+        monkeypatch.setattr(detector, "_segments", lambda _scene, segments=segments: segments)
+
+        def spy(self, scene, template, pose, segment, calls=calls):  # noqa: ANN001, ANN202
+            calls.append(segment.labels)
+            return refine(self, scene, template, pose, segment)
+
+        monkeypatch.setattr(Detector, "_refine_on_segment", spy)
+        found = detector._cluster_instances(scene, template)
+        assert found, with_cube
+        whole_coverage = max(f.coverage for f in found)
+        assert (whole_coverage < detector.config.alternative_min_coverage) == with_cube, whole_coverage
+    assert any(-1 in labels for labels in tried[True])  # the pieces tried
+    assert tried[False] and not any(-1 in labels for labels in tried[False])  # the whole only
