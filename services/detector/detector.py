@@ -808,8 +808,8 @@ class Detector:
                 poses = away(top[np.argsort(-gained, kind="stable")])
             for start in _distinct(poses, c.packed_refine, apart, turn_deg=c.packed_distinct_deg):
                 best: Found | None = None
-                for pose in _turned_about(start, up, centre, c.packed_turns):
-                    instance = self._verify(scene, template, self._refine_onto_scene(scene, template, pose))
+                for turned in _turned_about(start, up, centre, c.packed_turns):
+                    instance = self._verify(scene, template, self._refine_onto_scene(scene, template, turned))
                     if instance is None or instance.seen < c.packed_min_seen:
                         continue
                     own = Segment(instance.support, 0.0, frozenset({-1}), segment.key)
@@ -1338,13 +1338,13 @@ def near_symmetries(points: np.ndarray, tree: cKDTree, factor: float, count: int
 def _turned_about(pose: np.ndarray, up: np.ndarray, centre: np.ndarray, turns: int) -> list[np.ndarray]:
     """``pose`` and, for ``turns`` > 1, it turned about ``up`` (scene frame) through the posed
     model ``centre`` by each multiple of 1/``turns`` of a turn."""
+    from scipy.spatial.transform import Rotation
+
     out = [pose]
-    k = np.array([[0, -up[2], up[1]], [up[2], 0, -up[0]], [-up[1], up[0], 0]])
     at = pose[:3, :3] @ centre + pose[:3, 3]
     for i in range(1, turns):
-        angle = 2 * np.pi * i / turns
         turn = np.eye(4)
-        turn[:3, :3] = np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+        turn[:3, :3] = Rotation.from_rotvec(up * (2 * np.pi * i / turns)).as_matrix()
         turn[:3, 3] = at - turn[:3, :3] @ at
         out.append(turn @ pose)
     return out
