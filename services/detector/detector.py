@@ -48,6 +48,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
+from scipy.spatial.transform import Rotation
 
 from telepick.errors import InputError
 from telepick.fusion.cloud import Cloud, transform_points
@@ -1338,8 +1339,6 @@ def near_symmetries(points: np.ndarray, tree: cKDTree, factor: float, count: int
 def _turned_about(pose: np.ndarray, up: np.ndarray, centre: np.ndarray, turns: int) -> list[np.ndarray]:
     """``pose`` and, for ``turns`` > 1, it turned about ``up`` (scene frame) through the posed
     model ``centre`` by each multiple of 1/``turns`` of a turn."""
-    from scipy.spatial.transform import Rotation
-
     out = [pose]
     at = pose[:3, :3] @ centre + pose[:3, 3]
     for i in range(1, turns):

@@ -69,6 +69,24 @@ def ray_cast() -> Callable[..., tuple[np.ndarray, np.ndarray]]:
     return _ray_cast
 
 
+def _box_world(boxes: list[tuple[tuple[float, ...], tuple[float, ...]]], *meshes: object) -> object:
+    """An Open3D ray-casting scene of solid boxes (``(size, centre)`` each) and other legacy meshes."""
+    import open3d as o3d
+
+    world = o3d.t.geometry.RaycastingScene()
+    solids = [o3d.geometry.TriangleMesh.create_box(*size).translate(np.subtract(centre, np.divide(size, 2)))
+              for size, centre in boxes]  # fmt: skip
+    for shape in [*solids, *meshes]:
+        world.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(shape))
+    return world
+
+
+@pytest.fixture
+def box_world() -> Callable[..., object]:
+    """``box_world([(size, centre), ...], *meshes)``: a ray-casting scene of boxes (and meshes)."""
+    return _box_world
+
+
 @pytest.fixture
 def part_scene(tmp_path: Path) -> tuple[Path, np.ndarray]:
     """One T-LESS part (sampled anew, with noise) at a known pose, written as PLY: ``(file,

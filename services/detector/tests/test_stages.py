@@ -225,7 +225,7 @@ def test_a_table_whose_sides_are_seen_is_still_the_support(box_surface) -> None:
     assert at_the_edge.plane is None
 
 
-def test_a_fused_scan_of_a_table_seen_from_all_round_is_still_the_support(ray_cast) -> None:
+def test_a_fused_scan_of_a_table_seen_from_all_round_is_still_the_support(box_world, ray_cast) -> None:
     """A 60 x 50 x 2 cm table slab with three boxes on it, seen from four sides and merged: every
     side of the slab is seen, and the noisy top reaches past its edge, so the sides' points lie a
     few mm inside the top's outline. They are still its edge (``support_edge_m``, 8 mm): the
@@ -235,12 +235,9 @@ def test_a_fused_scan_of_a_table_seen_from_all_round_is_still_the_support(ray_ca
     from telepick.detector.config import DetectionConfig
     from telepick.detector.detector import Detector
 
-    world = o3d.t.geometry.RaycastingScene()
     boxes = [((0.6, 0.5, 0.02), (0.0, 0.0, -0.01))]
     boxes += [((0.05, 0.04, 0.03), (x, y, 0.015)) for x, y in ((-0.06, 0.0), (0.05, 0.04), (0.02, -0.07))]
-    for size, centre in boxes:
-        box = o3d.geometry.TriangleMesh.create_box(*size).translate(np.asarray(centre) - np.asarray(size) / 2)
-        world.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(box))
+    world = box_world(boxes)
     rng = np.random.default_rng(3)
     views = []
     for azimuth in np.radians([20.0, 110.0, 200.0, 290.0]):  # 0.7 m away, 37 deg up; 2 mm along each ray

@@ -150,9 +150,7 @@ def test_a_start_off_a_packed_box_climbs_onto_it(box_surface) -> None:
     assert support[0] > occupancy_support(off[None], starts[1][None, :1], model, normals, grid, cell_m=0.003)[0, 0]
 
 
-
-
-def test_a_packed_start_half_a_turn_round_is_tried_turned_back(box_surface, ray_cast, monkeypatch) -> None:
+def test_a_packed_start_half_a_turn_round_is_tried_turned_back(box_surface, box_world, ray_cast, monkeypatch) -> None:
     """An L-shaped part (a riser at one end) touching a drum, one noisy view: the occupancy
     ranks a part turned half round about as high as the true one (it fills much the same
     cells), so the packed generator refines each start turned back too. Given only the
@@ -163,15 +161,12 @@ def test_a_packed_start_half_a_turn_round_is_tried_turned_back(box_surface, ray_
     from telepick.detector import detector as module
     from telepick.detector.config import DetectionConfig
     from telepick.detector.detector import Detector
+    from telepick.transforms import rotation_angle_deg
 
     base, riser = np.array([0.08, 0.04, 0.02]), np.array([0.02, 0.04, 0.03])
     riser_at = np.array([0.03, 0.0, 0.025])  # its centre, in the part's frame (base centred at z 0.01)
-    world = o3d.t.geometry.RaycastingScene()
-    for size, centre in (((0.5, 0.5, 0.02), (0.0, 0.0, -0.01)), (base, (0.0, 0.0, 0.01)), (riser, riser_at)):
-        box = o3d.geometry.TriangleMesh.create_box(*size).translate(np.asarray(centre) - np.asarray(size) / 2)
-        world.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(box))
     drum = o3d.geometry.TriangleMesh.create_cylinder(0.025, 0.05, 48).translate([0.0, 0.047, 0.025])
-    world.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(drum))
+    world = box_world([((0.5, 0.5, 0.02), (0.0, 0.0, -0.01)), (base, (0.0, 0.0, 0.01)), (riser, riser_at)], drum)
     rng = np.random.default_rng(0)
     points, normals = ray_cast(world, np.array([0.35, -0.25, 0.4]), noise=lambda t: rng.normal(0, 0.001, t.shape))
     # The part's outer surface: each box's samples outside the other.
@@ -196,7 +191,7 @@ def test_a_packed_start_half_a_turn_round_is_tried_turned_back(box_surface, ray_
         out = []
         for instance in detector._packed_instances(scene, template, []):
             pose = instance.scene_from_model
-            turned = np.degrees(np.arccos(np.clip((np.trace(pose[:3, :3].T @ truth[:3, :3]) - 1) / 2, -1, 1)))
+            turned = rotation_angle_deg(pose[:3, :3].T @ truth[:3, :3])
             if np.linalg.norm(pose[:3, 3] - truth[:3, 3]) < 0.002 and turned < 2.0:
                 out.append(instance)
         return out
@@ -210,12 +205,11 @@ def test_a_packed_start_half_a_turn_round_is_tried_turned_back(box_surface, ray_
     assert not found_near_truth(1)
 
 
-def test_a_cluster_explained_only_in_part_has_its_pieces_tried(box_surface, ray_cast, monkeypatch) -> None:
+def test_a_cluster_explained_only_in_part_has_its_pieces_tried(box_surface, box_world, ray_cast, monkeypatch) -> None:
     """A box and a cube 8 mm from it are one cluster at the cluster radius, and small enough for
     the box's template to take it for one object. The box explains only part of it, so the
     cluster's pieces (the box's, the cube's) are tried as well; a cluster the box explains
     whole (the box alone, cut in two halves as its pieces) has them left out."""
-    import open3d as o3d
 
     from telepick.detector.clusters import Segment
     from telepick.detector.detector import Detector
@@ -223,13 +217,8 @@ def test_a_cluster_explained_only_in_part_has_its_pieces_tried(box_surface, ray_
     size = np.array([0.08, 0.05, 0.03])
 
     def scene_of(with_cube: bool):  # noqa: ANN202
-        world = o3d.t.geometry.RaycastingScene()
-        shapes = [o3d.geometry.TriangleMesh.create_box(0.5, 0.5, 0.02).translate([-0.25, -0.25, -0.02]),
-                  o3d.geometry.TriangleMesh.create_box(*size).translate(-size / 2 + [0, 0, size[2] / 2])]
-        if with_cube:
-            shapes.append(o3d.geometry.TriangleMesh.create_box(0.03, 0.03, 0.03).translate([0.048, -0.015, 0.0]))
-        for shape in shapes:
-            world.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(shape))
+        boxes = [((0.5, 0.5, 0.02), (0.0, 0.0, -0.01)), (size, (0.0, 0.0, size[2] / 2))]
+        world = box_world(boxes + [((0.03, 0.03, 0.03), (0.063, 0.0, 0.015))] * with_cube)
         rng = np.random.default_rng(0)
         points, normals = ray_cast(world, np.array([0.3, -0.2, 0.45]), noise=lambda t: rng.normal(0, 0.001, t.shape))
         return detector.prepare_scene(points, normals=normals)
