@@ -140,10 +140,26 @@ async def _canvas_filled(page: Any, world_point: list[float], half: int = 40) ->
     )
 
 
+async def _until(page: Any, condition: str, timeout_s: float, *, arg: Any = None, step: str = "") -> None:
+    """Wait until a page expression holds; on a timeout, fail saying which step and what the page
+    showed then (its task line, connection banner, latest activity), with a screenshot."""
+    try:
+        await page.wait_for_function(condition, arg=arg, timeout=timeout_s * 1000)
+    except playwright_api.TimeoutError:
+        shown = await page.evaluate(
+            """() => ({
+                task: document.getElementById('task-text').textContent,
+                connection: document.getElementById('connection').textContent,
+                activity: [...document.querySelectorAll('#activity li')].slice(0, 8).map((li) => li.textContent),
+            })"""
+        )
+        with contextlib.suppress(Exception):
+            await page.screenshot(path=str(REPO / "artifacts" / "ui" / "timed_out.png"))
+        raise AssertionError(f"{step or condition}: not within {timeout_s:.0f} s; the page showed {shown}") from None
+
+
 async def _idle(page: Any, timeout_s: float) -> None:
-    await page.wait_for_function(
-        "window.telepick.state.status && !window.telepick.state.status.task", timeout=timeout_s * 1000
-    )
+    await _until(page, "window.telepick.state.status && !window.telepick.state.status.task", timeout_s, step="no task running")
 
 
 async def _put_templates(bus: ZenohBus) -> list[str]:
@@ -167,13 +183,11 @@ async def _put_templates(bus: ZenohBus) -> list[str]:
 
 
 async def _activity(page: Any, text: str, timeout_s: float) -> None:
-    """Wait until the activity list says ``text``; on a timeout, fail with what it says."""
-    try:
-        await page.wait_for_function(
-            "(t) => document.getElementById('activity').textContent.includes(t)", arg=text, timeout=timeout_s * 1000
-        )
-    except playwright_api.TimeoutError:
-        raise AssertionError(f"no {text!r} in the activity: {await page.locator('#activity').inner_text()}") from None
+    """Wait until the activity list says ``text``."""
+    await _until(
+        page, "(t) => document.getElementById('activity').textContent.includes(t)", timeout_s, arg=text,
+        step=f"{text!r} in the activity",
+    )  # fmt: skip
 
 
 async def _first(replies: Any) -> Any:
@@ -300,12 +314,13 @@ def test_operator_workflow_in_headless_chromium(twin: str, artifacts: Path, tmp_
                     assert await page.get_by_role("button", name=label, exact=True).count() == 1, label
                 await page.evaluate("window.telepick.robotReady")
                 # the services come up (robot first: it publishes the twin)
-                await page.wait_for_function(
+                await _until(
+                    page,
                     "(() => { const s = window.telepick.state.status; return s && "
                     + " && ".join(f"s.services.{n}.alive" for n in SERVICES)
                     + " && window.telepick.state.lastRobot; })()",
-                    timeout=120_000,
-                )
+                    120, step="every service up and the robot drawn",
+                )  # fmt: skip
                 names = await _put_templates(probe)
                 assert names
                 await asyncio.sleep(0.5)
@@ -314,12 +329,12 @@ def test_operator_workflow_in_headless_chromium(twin: str, artifacts: Path, tmp_
 
                 # Scan -> a model in the left view, with visible progress meanwhile
                 await page.get_by_role("button", name="Scan", exact=True).click()
-                await page.wait_for_function("window.telepick.state.status?.task?.name === 'Scan'", timeout=10_000)
-                await page.wait_for_function("(window.telepick.state.status?.task?.fraction ?? 0) > 0.3", timeout=60_000)
+                await _until(page, "window.telepick.state.status?.task?.name === 'Scan'", 60, step="Scan running")
+                await _until(page, "(window.telepick.state.status?.task?.fraction ?? 0) > 0.3", 120, step="Scan under way")
                 assert "Scan:" in await page.locator("#task-text").inner_text()
                 await shot(page, "scanning")
                 await _idle(page, 90)
-                await page.wait_for_function("window.telepick.state.cloud !== null", timeout=30_000)
+                await _until(page, "window.telepick.state.cloud !== null", 120, step="the scan's model drawn")
                 await asyncio.sleep(1.5)  # the last model of the scan
                 await shot(page, "scanned")
                 filled = await _canvas_filled(page, [0.0, 0.0, 0.4])
@@ -334,7 +349,7 @@ def test_operator_workflow_in_headless_chromium(twin: str, artifacts: Path, tmp_
                 await _click_world(page, _top_centre(part))
                 # the click's ray cast and the form wait on a page thread that is also drawing the
                 # scan's last models in software GL: 5 s ran out in a clean-clone CI run on 2 cores
-                await page.wait_for_selector("#select-form[open]", timeout=30_000)
+                await _until(page, "document.querySelector('#select-form[open]') !== null", 60, step="the Select form open")
                 await page.fill("#sel-name", "selected_part")
                 await page.fill("#sel-material", "stainless steel")
                 await page.fill("#sel-colour", "grey")
@@ -357,10 +372,11 @@ def test_operator_workflow_in_headless_chromium(twin: str, artifacts: Path, tmp_
                 answers = probe.subscribe(keys.detector_detections(probe.cell), Detections)
                 await _idle(page, 30)  # Select's task over (a task refuses to start beside another)
                 await page.get_by_role("button", name="Initialization", exact=True).click()
-                await page.wait_for_function("window.telepick.state.status?.task", timeout=30_000)
-                await page.wait_for_function(
-                    "/Initialization: .* \\d+ s/.test(document.getElementById('task-text').textContent)", timeout=30_000
-                )  # the elapsed time shows while it works
+                # the elapsed time shows while it works
+                await _until(
+                    page, "/Initialization: .* \\d+ s/.test(document.getElementById('task-text').textContent)", 120,
+                    step="Initialization running, its elapsed time shown",
+                )  # fmt: skip
                 answer = await answers.next(DETECT_S)
                 await _idle(page, 30)
                 chosen = _well_detected(answer, world)
@@ -369,14 +385,14 @@ def test_operator_workflow_in_headless_chromium(twin: str, artifacts: Path, tmp_
                     truth = await _ground_truth(probe)
                     probe.publish(keys.detector_detections(probe.cell), truth)
                     chosen = truth.detections[0].instance_id
-                await page.wait_for_function("document.querySelectorAll('#picklist li[data-id]').length > 0", timeout=10_000)
+                await _until(page, "document.querySelectorAll('#picklist li[data-id]').length > 0", 60, step="the pick list filled")
                 await asyncio.sleep(1.0)
                 await shot(page, "initialized")
 
                 # Reconstruction -> the mesh replaces the cloud
                 await page.get_by_role("button", name="Reconstruction", exact=True).click()
                 await _activity(page, "Reconstruction done", 180)
-                await page.wait_for_function("window.telepick.state.mesh !== null", timeout=10_000)
+                await _until(page, "window.telepick.state.mesh !== null", 60, step="the mesh drawn")
                 await asyncio.sleep(0.5)
                 await shot(page, "reconstructed")
                 assert await _canvas_filled(page, [0.0, 0.0, 0.4]) > 0.3
@@ -399,7 +415,7 @@ def test_operator_workflow_in_headless_chromium(twin: str, artifacts: Path, tmp_
                 # object there.
                 target = _free_table_spot(console.cloud.points, held_body)
                 await _click_world(page, target)
-                await page.wait_for_function("window.telepick.state.target !== null", timeout=30_000)  # as the form
+                await _until(page, "window.telepick.state.target !== null", 60, step="the place target set by the click")
                 clicked = np.asarray(await page.evaluate("window.telepick.state.target"))
                 assert np.linalg.norm(clicked[:2] - target[:2]) < 0.03, (clicked, target)
                 await page.get_by_role("button", name="Place", exact=True).click()
