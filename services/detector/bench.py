@@ -11,6 +11,11 @@ ones and time per scene for both methods, the paper's Table 1 in form (keypoints
 scene, ISS vs Harris-3D), and with ``--instances N`` the time of a 10-template request shared by
 N worker processes against one (shared as the service shares it: by cost, ``sharing.deal``).
 
+``--unseen N`` adds N single views and N fused scans of parts that nothing ships (made up per
+scene by :func:`~telepick.detector.scenes.unseen_parts`), detected as ``telepick detect`` does
+it: the scene and the five parts written to PLY files and read back by ``detect_files`` (units
+inferred, templates prepared anew: its ``time_s``), every part a template in every scene.
+
 The per-scene times are one detector's, on ``DetectionConfig.workers`` threads (default 2).
 The scale-out runs its instances with ``workers=1`` each (one instance per core, as it is
 deployed), so that it measures how well a request's templates are shared among instances, not
@@ -22,6 +27,7 @@ from __future__ import annotations
 import json
 import time
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 
 import numpy as np
 
@@ -32,11 +38,12 @@ from telepick.transforms import rotation_angle_deg
 from .config import DetectionConfig
 from .detector import Detector
 from .keypoints import iss_keypoints
-from .scenes import TwinScene, make_scene
+from .offline import detect_files
+from .scenes import TwinScene, make_scene, unseen_parts
 from .sharing import deal
 from .surface import downsample
 
-__all__ = ["baseline_detect", "mssd", "run_bench", "score", "symmetries"]
+__all__ = ["baseline_detect", "mssd", "run_bench", "score", "symmetries", "unseen_scene"]
 
 
 def symmetries(vertices: np.ndarray, triangles: np.ndarray | None = None, *, tolerance: float = 0.015,
@@ -252,7 +259,7 @@ def _detect_share(args: tuple) -> float:
     return time.process_time() - start
 
 
-def run_bench(*, as_json: bool = False, scenes: int = 4, instances: int = 1, baseline: bool = True) -> int:
+def run_bench(*, as_json: bool = False, scenes: int = 4, instances: int = 1, baseline: bool = True, unseen: int = 0) -> int:
     catalogue = object_catalogue()
     meshes = {name: read_mesh(asset_path(path))[0] for name, path in catalogue.items()}
     syms = {name: symmetries(*read_mesh(asset_path(path))) for name, path in catalogue.items()}
@@ -326,6 +333,8 @@ def run_bench(*, as_json: bool = False, scenes: int = 4, instances: int = 1, bas
         out["scale_out"] = {"templates": len(names), "seconds": timings, "speed_up": timings[1] / timings[instances],
                             "workers_per_instance": SCALE_OUT_WORKERS, "runs": runs, "cpu_seconds": cpu_s, "cpu_speed_up": cpu_s[1] / cpu_s[instances],
                             "shares": [sorted(s) for s in deal(names, [f"{i:03d}" for i in range(instances)], costs).values()]}
+    if unseen:
+        out["unseen"] = _unseen(unseen, baseline)
     if as_json:
         print(json.dumps(out, indent=1))
         return 0
@@ -345,7 +354,65 @@ def run_bench(*, as_json: bool = False, scenes: int = 4, instances: int = 1, bas
             print(f"  {method:<16} {bucket:>8} | {r['objects']:>4} {recall:>6} | {r['detections']:>4} {precision:>6}")
     if "scale_out" in out:
         print(f"scale-out: {out['scale_out']}")
+    if "unseen" in out:
+        print("Unseen parts (telepick detect on PLY files, 5 templates per scene):")
+        for key, s in out["unseen"]["methods"].items():
+            print(f"  {key:<24} {s['recall']:>7.3f} {s['precision']:>9.3f} {s['translation_error_mm']:>9.2f} "
+                  f"{s['rotation_error_deg']:>9.2f} {s['seconds_per_scene']:>8.2f} {s['mean_points']:>8.0f}")
+        for method, table in out["unseen"]["occlusion"].items():
+            for bucket, r in table.items():
+                recall = "-" if r["recall"] is None else f"{r['recall']:.3f}"
+                print(f"  {method:<16} {bucket:>8} | {r['objects']:>4} {recall:>6} | {r['detections']:>4}")
     return 0
+
+
+UNSEEN_SEED = 7000  # the parts' seeds: apart from the scenes' own
+
+
+def unseen_scene(kind: str, seed: int, folder: Path | str) -> tuple[TwinScene, dict, dict[str, str], dict]:
+    """One scene of made-up parts detected from files: ``(scene, parts, part files, the JSON
+    of detect_files)``. The five parts (name -> vertices, triangles) are written to PLY meshes
+    and the scene to a PLY of points and colours (no normals) in ``folder``."""
+    import open3d as o3d
+
+    parts = unseen_parts(UNSEEN_SEED + seed)
+    files = {}
+    for name, (vertices, triangles) in parts.items():
+        files[name] = f"{folder}/{name}.ply"
+        mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles))
+        o3d.io.write_triangle_mesh(files[name], mesh)
+    scene = make_scene(seed=seed, objects=3 + seed % 4, kind=kind, elevation_deg=35.0 + 10.0 * (seed % 4), meshes=parts)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.points))
+    cloud.colors = o3d.utility.Vector3dVector(scene.colours / 255.0)
+    scene_file = f"{folder}/scene_{kind}_{seed}.ply"
+    o3d.io.write_point_cloud(scene_file, cloud)
+    return scene, parts, files, detect_files(scene_file, sorted(files.items()))
+
+
+def _unseen(scenes: int, baseline: bool) -> dict:
+    """Recall, precision, errors and ``telepick detect``'s time on scenes of made-up parts."""
+    import tempfile
+
+    rows: dict[str, dict] = {}
+    scored: dict[str, list[dict]] = {}
+    with tempfile.TemporaryDirectory(prefix="telepick-unseen-") as tmp:
+        for kind in ("view", "fused"):
+            for seed in range(scenes):
+                scene, parts, files, answer = unseen_scene(kind, seed, tmp)
+                found = [(d["name"], np.asarray(d["pose"])) for d in answer["detections"]]
+                vertices = {name: v for name, (v, _) in parts.items()}
+                syms = {name: symmetries(v, t) for name, (v, t) in parts.items()}
+                result = score(scene, found, vertices, syms)
+                _add(rows, f"ours/unseen_{kind}", result, answer["time_s"], len(scene.points))
+                scored.setdefault("ours", []).append(result)
+                if baseline:
+                    templates = {name: (m.points, m.normals) for name in sorted(files) for m in [load_model(files[name])]}
+                    start = time.perf_counter()
+                    result = score(scene, baseline_detect(scene, templates), vertices, syms)
+                    _add(rows, f"fpfh_ransac_icp/unseen_{kind}", result, time.perf_counter() - start, len(scene.points))
+                    scored.setdefault("fpfh_ransac_icp", []).append(result)
+    return {"methods": {key: _summary(value) for key, value in rows.items()},
+            "occlusion": {method: occlusion_table(results) for method, results in scored.items()}}
 
 
 def _add(rows: dict, key: str, result: dict, seconds: float, points: int) -> None:

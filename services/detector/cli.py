@@ -48,7 +48,9 @@ def _cmd_detect(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from .bench import run_bench
 
-    return run_bench(as_json=args.json, scenes=args.scenes, instances=args.instances, baseline=not args.no_baseline)
+    return run_bench(
+        as_json=args.json, scenes=args.scenes, instances=args.instances, baseline=not args.no_baseline, unseen=args.unseen
+    )
 
 
 def add_commands(subparsers: argparse._SubParsersAction) -> None:
@@ -76,4 +78,6 @@ def add_benchmarks(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--scenes", type=int, default=4, help="scenes per kind (single view, fused scan, cluttered view)")
     p.add_argument("--instances", type=int, default=1, help="detector processes sharing the templates")
     p.add_argument("--no-baseline", action="store_true", help="skip the Open3D baseline")
+    p.add_argument("--unseen", type=int, default=0, metavar="N",
+                   help="also N single views and N fused scans of made-up parts, detected from PLY files as telepick detect does")
     p.set_defaults(func=_cmd_bench)

@@ -14,6 +14,7 @@ they touch and hide each other: 0-60% occlusion, as the detector's issue asks fo
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -26,7 +27,7 @@ from telepick.robot.world import CellLayout, CellWorld, build_world
 
 from .surface import downsample, surface_normals
 
-__all__ = ["SceneObject", "TwinScene", "look_at", "make_scene", "template_meshes"]
+__all__ = ["SceneObject", "TwinScene", "look_at", "make_scene", "template_meshes", "unseen_parts"]
 
 
 @dataclass(frozen=True)
@@ -98,18 +99,22 @@ def make_scene(
     clutter: bool = False,
     clutter_radius_m: float = 0.11,
     clutter_clearance_m: float = 0.004,
+    meshes: Mapping[str, tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> TwinScene:
     """A scene of the twin (see the module doc); ``elevation_deg`` sets how much is occluded, and
     ``clutter`` packs the objects within ``clutter_radius_m`` of the table's centre, footprints
-    ``clutter_clearance_m`` apart (the radius grows until they fit)."""
+    ``clutter_clearance_m`` apart (the radius grows until they fit). ``meshes`` puts these parts
+    on the table instead of the shipped ones (see :func:`unseen_parts`)."""
     if not clutter:
-        world = build_world(seed=seed, object_count=objects, object_names=object_names)
+        world = build_world(seed=seed, object_count=objects, object_names=object_names, meshes=meshes)
     else:
         radius = clutter_radius_m
         while True:
             layout = replace(CellLayout(), placement_radius_m=radius, clearance_m=clutter_clearance_m)
             try:
-                world = build_world(seed=seed, object_count=objects, object_names=object_names, layout=layout)
+                world = build_world(
+                    seed=seed, object_count=objects, object_names=object_names, layout=layout, meshes=meshes
+                )
                 break
             except ValueError:
                 if radius > CellLayout().placement_radius_m:
@@ -159,7 +164,7 @@ def make_scene(
         points, colours, normals = merged.points, merged.colours, merged.normals
     truth = [
         SceneObject(
-            b.mesh.rsplit("/", 1)[-1].removesuffix(".ply"),
+            b.mesh.rsplit("/", 1)[-1].removesuffix(".ply") if b.mesh else b.name.rsplit("_", 1)[0],
             b.name,
             b.world_from_body.copy(),
             1.0 - visible[b.name] / alone[b.name] if alone[b.name] else 1.0,
@@ -168,3 +173,72 @@ def make_scene(
         for b in world.objects
     ]
     return TwinScene(points, colours, normals, truth, kind, seed, cameras)
+
+
+def unseen_parts(seed: int, count: int = 5) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """``count`` parts made up by ``seed``, none of them shipped: name -> (vertices, triangles)
+    in metres, closed and wound outwards.
+
+    Each is a prism over an outline that is star-shaped about a point (so a fan from it fills
+    the caps): a block, a round or polygonal boss, an L or T bracket, a cross, or a cam with a
+    notched rim, 3-11 cm across and 1-6 cm tall, in the range of the twin's parts. They stand in
+    for "meshes the detector has never seen" (the issue's check), from nothing but the seed.
+    """
+    rng = np.random.default_rng(seed)
+    out = {}
+    for k in range(count):
+        kind = ["block", "boss", "bracket", "tee", "cross", "cam"][rng.integers(6)]
+        size = rng.uniform(0.03, 0.11)
+        height = rng.uniform(0.01, 0.06)
+        outline, kernel = _outline(kind, size, rng)
+        out[f"unseen_{seed}_{k}_{kind}"] = _prism(outline, kernel, height)
+    return out
+
+
+def _outline(kind: str, size: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A counter-clockwise outline ``(N, 2)`` and a point it is star-shaped about."""
+    if kind == "block":
+        a, b = size / 2, size * rng.uniform(0.3, 0.9) / 2
+        return np.array([[-a, -b], [a, -b], [a, b], [-a, b]]), np.zeros(2)
+    if kind == "boss":
+        sides = int(rng.choice([5, 6, 8, 40]))
+        angles = np.arange(sides) * 2 * np.pi / sides
+        return size / 2 * np.stack([np.cos(angles), np.sin(angles)], axis=1), np.zeros(2)
+    if kind == "cam":
+        lobes = int(rng.integers(7, 13))  # jittered, never half a turn apart: the centre sees the rim
+        angles = (np.arange(lobes) + rng.uniform(-0.35, 0.35, lobes)) * 2 * np.pi / lobes
+        radii = size / 2 * rng.uniform(0.45, 1.0, len(angles))
+        return np.stack([radii * np.cos(angles), radii * np.sin(angles)], axis=1), np.zeros(2)
+    arm = size * rng.uniform(0.2, 0.4)
+    if kind == "bracket":  # an L: its corner square sees all of it
+        b = size * rng.uniform(0.5, 1.0)
+        return np.array([[0, 0], [size, 0], [size, arm], [arm, arm], [arm, b], [0, b]]), np.array([arm / 2, arm / 2])
+    if kind == "tee":  # the junction sees the bar and the stem
+        h, w = size / 2, arm / 2
+        stem = size * rng.uniform(0.5, 1.0)
+        return np.array([[-h, 0], [h, 0], [h, arm], [w, arm], [w, arm + stem], [-w, arm + stem], [-w, arm], [-h, arm]]), np.array([0, arm / 2])
+    h, w = size / 2, arm / 2  # a cross
+    return np.array([
+        [w, -w], [h, -w], [h, w], [w, w], [w, h], [-w, h], [-w, w], [-h, w], [-h, -w], [-w, -w], [-w, -h], [w, -h],
+    ]), np.zeros(2)  # fmt: skip
+
+
+def _prism(outline: np.ndarray, kernel: np.ndarray, height: float) -> tuple[np.ndarray, np.ndarray]:
+    """The closed prism over ``outline`` (counter-clockwise) from z = 0 to ``height``, centred on
+    its bounding box; the caps are fans from ``kernel``."""
+    n = len(outline)
+    bottom = np.column_stack([outline, np.zeros(n)])
+    top = np.column_stack([outline, np.full(n, height)])
+    centres = np.array([[*kernel, 0.0], [*kernel, height]])
+    vertices = np.concatenate([bottom, top, centres])
+    i = np.arange(n)
+    j = (i + 1) % n
+    cb, ct = 2 * n, 2 * n + 1
+    triangles = np.concatenate([
+        np.stack([np.full(n, ct), n + i, n + j], axis=1),  # top, facing +z
+        np.stack([np.full(n, cb), j, i], axis=1),  # bottom, facing -z
+        np.stack([i, j, n + j], axis=1),  # sides, facing out (outline counter-clockwise)
+        np.stack([i, n + j, n + i], axis=1),
+    ]).astype(np.int32)  # fmt: skip
+    vertices -= (vertices.min(axis=0) + vertices.max(axis=0)) / 2
+    return vertices, triangles

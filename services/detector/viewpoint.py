@@ -247,7 +247,11 @@ def bare_viewpoint(
         return view_conflicts(points, np.where(towards[:, None], lines, -lines), centre, at, spacing)
 
     one_layer = _BARE_ONE_LAYER * len(points)
-    if not _origin_amid(points) and cost(np.zeros(3)) <= one_layer:
+    # A sensor frame's origin sees the parts, so it is on their side of the support: a world
+    # frame's origin on the floor under the table is not one (from there every part hides
+    # behind the table, and a fused scan's few conflicts passed it for a single view).
+    facing = up is None or float(-centre @ up) > 0
+    if facing and not _origin_amid(points) and cost(np.zeros(3)) <= one_layer:
         return np.zeros(3)
     radius = float(np.linalg.norm(points - centre, axis=1).max())
     far = 3.0 * radius

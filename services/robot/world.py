@@ -13,6 +13,7 @@ its footprint and settles on the stable face nearest to its orientation.
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from functools import cache, cached_property
 
@@ -421,20 +422,23 @@ def build_world(
     object_names: list[str] | None = None,
     layout: CellLayout | None = None,
     max_tries: int = 400,
+    meshes: Mapping[str, tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> CellWorld:
     """The cell with ``object_count`` objects placed on the table by ``seed``.
 
     Objects are drawn from the shipped catalogue (without repeats while it lasts), each laid in a
     stable pose drawn by its probability, turned by a random yaw and put where its footprint
     keeps ``clearance_m`` from every other one. Raises ValueError if they do not fit.
+    ``meshes`` (name -> vertices, triangles) replaces the catalogue with parts that are not
+    shipped (the detection bench's unseen ones); their bodies have no asset path.
     """
     layout = layout or CellLayout()
     rng = np.random.default_rng(seed)
-    catalogue = object_catalogue()
+    catalogue = object_catalogue() if meshes is None else dict.fromkeys(meshes, "")
     names = list(object_names or catalogue)
     unknown = [n for n in names if n not in catalogue]
     if unknown:
-        raise ValueError(f"unknown object meshes {unknown}; shipped: {sorted(catalogue)}")
+        raise ValueError(f"unknown object meshes {unknown}; available: {sorted(catalogue)}")
     order: list[str] = []
     while len(order) < object_count:
         order.extend(rng.permutation(names).tolist())
@@ -443,7 +447,7 @@ def build_world(
     footprints: list[np.ndarray] = []
     tx, ty = layout.table_size_m
     for index, mesh_name in enumerate(order[:object_count]):
-        vertices, triangles = read_mesh(asset_path(catalogue[mesh_name]))
+        vertices, triangles = read_mesh(asset_path(catalogue[mesh_name])) if meshes is None else meshes[mesh_name]
         body = Body(
             f"{mesh_name}_{index}", vertices, triangles, np.eye(4), _object_colour(rng), catalogue[mesh_name]
         )

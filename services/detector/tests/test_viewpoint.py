@@ -103,6 +103,20 @@ def test_bare_fused_scan_has_no_one_sensor(ray_cast: Callable) -> None:
     assert bare_viewpoint(fused.points, _scrambled(fused.normals, rng), up=np.array([0.0, 0.0, 1.0])) is None
 
 
+def test_bare_fused_scan_is_not_seen_from_under_the_table() -> None:
+    """The twin's fused scan of five made-up parts as bare points, in the world frame: its origin
+    lies on the floor, 0.4 m under the table, outside the points' bounds. From there a few
+    conflicts passed it for a sensor frame's origin, and the normals, turned down towards it,
+    lost every part (0 of 5)."""
+    from telepick.detector.detector import Detector
+    from telepick.detector.scenes import make_scene, unseen_parts
+
+    scene = make_scene(seed=2, objects=5, kind="fused", elevation_deg=55.0, meshes=unseen_parts(7002))
+    prepared = Detector().prepare_scene(scene.points, colours=scene.colours)
+    table_z = float(np.median(scene.points[:, 2]))
+    assert prepared.viewpoint is None or prepared.viewpoint[2] > table_z + 0.2
+
+
 def test_a_scene_of_bare_points_is_prepared_as_seen_from_its_sensor(ray_cast: Callable) -> None:
     """No normals in the file: the prepared scene still has its sensor, and normals facing it."""
     from telepick.detector.detector import Detector

@@ -1,0 +1,52 @@
+"""Parts that nothing ships (scenes.unseen_parts), and ``telepick detect``'s code path on them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from telepick.detector.bench import _closest_symmetric, _errors, score, symmetries, unseen_scene
+from telepick.detector.scenes import unseen_parts
+from telepick.robot.assets import object_catalogue
+
+
+def test_unseen_parts_are_closed_outward_new_and_seeded() -> None:
+    parts = unseen_parts(11, count=12)
+    assert len(parts) == 12 and not set(parts) & set(object_catalogue())
+    for name, (vertices, triangles) in parts.items():
+        # Closed: every directed edge once, and its reverse once (consistent winding).
+        edges = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
+        directed = {tuple(e) for e in edges.tolist()}
+        assert len(directed) == len(edges), name
+        assert all((b, a) in directed for a, b in directed), name
+        # Wound outwards: the signed volume is positive, about the prism's.
+        a, b, c = (vertices[triangles[:, i]] for i in range(3))
+        volume = np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6
+        assert volume > 0, name
+        extent = np.ptp(vertices, axis=0)
+        assert 0.02 < extent[:2].max() < 0.12 and 0.009 < extent[2] < 0.061, (name, extent)
+        assert np.allclose((vertices.min(axis=0) + vertices.max(axis=0)) / 2, 0.0)
+    again = unseen_parts(11, count=12)
+    assert all(np.array_equal(parts[n][0], again[n][0]) for n in parts)
+    assert not set(unseen_parts(12)) & set(parts)
+
+
+def test_detect_finds_made_up_parts_in_a_view_from_files(tmp_path: Path) -> None:
+    """The issue's check in small: a single view of three parts the detector has never seen, as
+    a PLY of bare points, five PLY meshes as templates; each part found once, where it lies."""
+    scene, parts, files, answer = unseen_scene("view", 0, tmp_path)
+    assert sorted(Path(f).name for f in files.values()) == sorted(f"{n}.ply" for n in parts)
+    # The parts lie on the twin's table as placed (the world builder took them for the catalogue).
+    assert len(scene.objects) == 3 and {o.name for o in scene.objects} <= set(parts)
+    for o in scene.objects:
+        vertices = parts[o.name][0] @ o.world_from_object[:3, :3].T + o.world_from_object[:3, 3]
+        assert abs(vertices[:, 2].min() - 0.4) < 1e-3, o.name
+    found = [(d["name"], np.asarray(d["pose"])) for d in answer["detections"]]
+    syms = {name: symmetries(v, t) for name, (v, t) in parts.items()}
+    result = score(scene, found, {n: v for n, (v, _) in parts.items()}, syms)
+    assert result["correct"] == result["truth"] == result["detections"] == 3, answer
+    for name, pose in found:
+        truth = next(o.world_from_object for o in scene.objects if o.name == name)
+        translation, _ = _errors(pose, _closest_symmetric(pose, truth, parts[name][0], syms[name]))
+        assert translation < 0.003, (name, translation)
