@@ -285,6 +285,7 @@ def batched_icp(
     view_gap: float = 0.1,
     coarse: NearestGrid | None = None,
     coarse_from_m: float = 0.0,
+    share_kept: int = 0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Trimmed point-to-point ICP of the cluster onto the model from every pose at once.
 
@@ -296,7 +297,10 @@ def batched_icp(
     ``view`` (poses -> score, higher better), scored once at iteration ``view_from`` and
     again on the survivors, breaks the ties from then on: hypotheses within ``view_gap`` of the
     best share are ranked by it (a single view fits a flat part turned or flipped about as
-    well; what the sensor saw of the model at each pose tells them apart).
+    well; what the sensor saw of the model at each pose tells them apart). The ``share_kept``
+    best by share stay on however the view ranks them, second and on: scored before they are
+    refined and from a noisy sensor (or a viewpoint estimated from bare points), the view can
+    rank a flip above the pose that fits the cluster best.
 
     With ``coarse`` (a :class:`NearestGrid` of ``model``), iterations pairing within
     ``coarse_from_m`` or more look the model points up there: those run every hypothesis, and
@@ -328,6 +332,9 @@ def batched_icp(
             # Ties first (by view), then the rest by share.
             tie = share >= share.max() - view_gap
             order = np.lexsort((-share, -np.where(tie, score, -np.inf), ~tie))[:count]
+            missing = [j for j in np.argsort(-share, kind="stable")[: min(share_kept, count - 1)] if j not in order]
+            if missing:
+                order = np.r_[order[:1], missing, order[1 : count - len(missing)]]
             score = score[order]
         poses, share = poses[order], share[order]
     return poses, share

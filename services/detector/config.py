@@ -243,6 +243,9 @@ class DetectionConfig(_Section):
         default=4, ge=0, description="Batched ICP iteration from which view evidence ranks the ties"
     )
     cluster_view_points: int = Field(default=200, ge=10, description="Model points the view evidence is scored on")
+    cluster_share_kept: int = Field(
+        default=2, ge=0, description="Batched ICP poses kept by cluster share however the view evidence ranks them"
+    )
     cluster_refine: int = Field(default=3, ge=1, description="Best poses per cluster and template refined and verified")
     cluster_refine_distances_m: list[float] = Field(
         default=[0.006, 0.003], min_length=1, description="Point-to-plane ICP (cluster onto template) stages"

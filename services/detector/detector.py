@@ -728,7 +728,7 @@ class Detector:
                 poses, cluster, template.tree, template.points,
                 thresholds=c.cluster_icp_thresholds_m, keep=c.cluster_icp_keep,
                 view=view, view_from=c.cluster_view_iteration, view_gap=c.cluster_share_gap,
-                coarse=self._grid(template), coarse_from_m=c.cluster_grid_from_m,
+                coarse=self._grid(template), coarse_from_m=c.cluster_grid_from_m, share_kept=c.cluster_share_kept,
             )  # fmt: skip
             # The cluster lies on the model: a template that cannot explain most of it is not it
             # (a union of clusters or a piece of one: nearly all, it must be one object whole),

@@ -70,6 +70,34 @@ def test_near_symmetries_of_a_box_are_its_half_turns() -> None:
     assert np.allclose(turns[:, :3, 3], 0.0, atol=2e-3)  # about the centre
 
 
+def test_the_pose_that_fits_the_cluster_best_stays_however_the_view_ranks_it(box_surface: Callable) -> None:
+    """The view evidence ranks poses that fit about as well; the best fit by share is kept on
+    as well (``share_kept``), second: a noisy view can rank a flip above it."""
+    from scipy.spatial import cKDTree
+
+    from telepick.detector.clusters import batched_icp
+
+    model, _ = box_surface(np.array([0.06, 0.05, 0.03]), 0.002)
+    truth, shifted_x, shifted_y = np.eye(4), np.eye(4), np.eye(4)
+    shifted_x[0, 3], shifted_y[1, 3] = 0.006, 0.006  # their faces across the shift pair with nothing
+    hypotheses = np.stack([truth, shifted_x, shifted_y])
+
+    def prefer_shifted(poses: np.ndarray) -> np.ndarray:  # a view that ranks the true pose last
+        return np.linalg.norm(poses[:, :3, 3], axis=1)
+
+    def kept(share_kept: int) -> np.ndarray:
+        poses, share = batched_icp(
+            hypotheses, model, cKDTree(model), model, thresholds=[0.005], keep=[2],
+            view=prefer_shifted, view_gap=0.5, share_kept=share_kept,
+        )  # fmt: skip
+        assert len(poses) == 2
+        return np.linalg.norm(poses[:, :3, 3], axis=1)
+
+    assert np.all(kept(0) > 0.004)  # the view alone: both shifted poses
+    offsets = kept(1)
+    assert offsets[0] > 0.004 and offsets[1] < 1e-6  # the view's best first, the best fit second
+
+
 def test_twin_fused_scan_every_part_found_where_it_lies() -> None:
     """Full detection on a fused twin scan (the demo's setting) against the twin's truth."""
     from scipy.spatial import cKDTree
