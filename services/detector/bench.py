@@ -11,7 +11,7 @@ ones and time per scene for both methods, the paper's Table 1 in form (keypoints
 scene, ISS vs Harris-3D), and with ``--instances N`` the time of a 10-template request shared by
 N worker processes against one (shared as the service shares it: by cost, ``sharing.deal``).
 
-``--unseen N`` adds N single views and N fused scans of parts that nothing ships (made up per
+``--unseen N`` adds N single views, N fused scans and N cluttered views of parts that nothing ships (made up per
 scene by :func:`~telepick.detector.scenes.unseen_parts`), detected as ``telepick detect`` does
 it: the scene and the five parts written to PLY files and read back by ``detect_files`` (units
 inferred, templates prepared anew: its ``time_s``), every part a template in every scene.
@@ -370,8 +370,8 @@ UNSEEN_SEED = 7000  # the parts' seeds: apart from the scenes' own
 
 
 def unseen_scene(kind: str, seed: int, folder: Path | str) -> tuple[TwinScene, dict, dict[str, str], dict]:
-    """One scene of made-up parts detected from files: ``(scene, parts, part files, the JSON
-    of detect_files)``. The five parts (name -> vertices, triangles) are written to PLY meshes
+    """One scene of made-up parts detected from files (``kind``: view, fused or cluttered, as
+    the twin's): ``(scene, parts, part files, the JSON of detect_files)``. The five parts (name -> vertices, triangles) are written to PLY meshes
     and the scene to a PLY of points and colours (no normals) in ``folder``."""
     import open3d as o3d
 
@@ -381,7 +381,11 @@ def unseen_scene(kind: str, seed: int, folder: Path | str) -> tuple[TwinScene, d
         files[name] = f"{folder}/{name}.ply"
         mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles))
         o3d.io.write_triangle_mesh(files[name], mesh)
-    scene = make_scene(seed=seed, objects=3 + seed % 4, kind=kind, elevation_deg=35.0 + 10.0 * (seed % 4), meshes=parts)
+    if kind == "cluttered":  # packed and seen from low, as the twin's cluttered views
+        scene = make_scene(seed=seed, objects=4 + seed % 3, kind="view", elevation_deg=25.0 + 5.0 * (seed % 3),
+                           clutter=True, meshes=parts)  # fmt: skip
+    else:
+        scene = make_scene(seed=seed, objects=3 + seed % 4, kind=kind, elevation_deg=35.0 + 10.0 * (seed % 4), meshes=parts)
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.points))
     cloud.colors = o3d.utility.Vector3dVector(scene.colours / 255.0)
     scene_file = f"{folder}/scene_{kind}_{seed}.ply"
@@ -396,7 +400,7 @@ def _unseen(scenes: int, baseline: bool) -> dict:
     rows: dict[str, dict] = {}
     scored: dict[str, list[dict]] = {}
     with tempfile.TemporaryDirectory(prefix="telepick-unseen-") as tmp:
-        for kind in ("view", "fused"):
+        for kind in ("view", "fused", "cluttered"):
             for seed in range(scenes):
                 scene, parts, files, answer = unseen_scene(kind, seed, tmp)
                 found = [(d["name"], np.asarray(d["pose"])) for d in answer["detections"]]

@@ -79,5 +79,5 @@ def add_benchmarks(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--instances", type=int, default=1, help="detector processes sharing the templates")
     p.add_argument("--no-baseline", action="store_true", help="skip the Open3D baseline")
     p.add_argument("--unseen", type=int, default=0, metavar="N",
-                   help="also N single views and N fused scans of made-up parts, detected from PLY files as telepick detect does")
+                   help="also N single views, fused scans and cluttered views of made-up parts, detected from PLY files as telepick detect does")
     p.set_defaults(func=_cmd_bench)
