@@ -11,10 +11,11 @@ ones and time per scene for both methods, the paper's Table 1 in form (keypoints
 scene, ISS vs Harris-3D), and with ``--instances N`` the time of a 10-template request shared by
 N worker processes against one (shared as the service shares it: by cost, ``sharing.deal``).
 
-``--unseen N`` adds N single views, N fused scans and N cluttered views of parts that nothing ships (made up per
-scene by :func:`~telepick.detector.scenes.unseen_parts`), detected as ``telepick detect`` does
-it: the scene and the five parts written to PLY files and read back by ``detect_files`` (units
-inferred, templates prepared anew: its ``time_s``), every part a template in every scene.
+``--unseen N`` adds N single views, N fused scans and N cluttered views of parts that nothing
+ships (made up per scene by :func:`~telepick.detector.scenes.unseen_parts`), detected as
+``telepick detect`` does it: the scene (bare points) and the five parts written to PLY files and
+read back by ``detect_files`` (units inferred, templates prepared anew: its ``time_s``), every
+part a template in every scene.
 
 The per-scene times are one detector's, on ``DetectionConfig.workers`` threads (default 2).
 The scale-out runs its instances with ``workers=1`` each (one instance per core, as it is
@@ -371,8 +372,9 @@ UNSEEN_SEED = 7000  # the parts' seeds: apart from the scenes' own
 
 def unseen_scene(kind: str, seed: int, folder: Path | str) -> tuple[TwinScene, dict, dict[str, str], dict]:
     """One scene of made-up parts detected from files (``kind``: view, fused or cluttered, as
-    the twin's): ``(scene, parts, part files, the JSON of detect_files)``. The five parts (name -> vertices, triangles) are written to PLY meshes
-    and the scene to a PLY of points and colours (no normals) in ``folder``."""
+    the twin's): ``(scene, parts, part files, the JSON of detect_files)``. The five parts (name
+    -> vertices, triangles) are written to PLY meshes and the scene to a PLY of points and
+    colours (no normals) in ``folder``."""
     import open3d as o3d
 
     parts = unseen_parts(UNSEEN_SEED + seed)
@@ -410,7 +412,8 @@ def _unseen(scenes: int, baseline: bool) -> dict:
                 _add(rows, f"ours/unseen_{kind}", result, answer["time_s"], len(scene.points))
                 scored.setdefault("ours", []).append(result)
                 if baseline:
-                    templates = {name: (m.points, m.normals) for name in sorted(files) for m in [load_model(files[name])]}
+                    models = {name: load_model(file) for name, file in sorted(files.items())}
+                    templates = {name: (m.points, m.normals) for name, m in models.items()}
                     start = time.perf_counter()
                     result = score(scene, baseline_detect(scene, templates), vertices, syms)
                     _add(rows, f"fpfh_ransac_icp/unseen_{kind}", result, time.perf_counter() - start, len(scene.points))
