@@ -146,15 +146,16 @@ async def _until(page: Any, condition: str, timeout_s: float, *, arg: Any = None
     try:
         await page.wait_for_function(condition, arg=arg, timeout=timeout_s * 1000)
     except playwright_api.TimeoutError:
-        shown = await page.evaluate(
-            """() => ({
-                task: document.getElementById('task-text').textContent,
-                connection: document.getElementById('connection').textContent,
-                activity: [...document.querySelectorAll('#activity li')].slice(0, 8).map((li) => li.textContent),
-            })"""
-        )
-        with contextlib.suppress(Exception):
-            await page.screenshot(path=str(REPO / "artifacts" / "ui" / "timed_out.png"))
+        shown: Any = "nothing (the page did not answer)"
+        with contextlib.suppress(Exception):  # what went wrong is the timeout, not this
+            shown = await asyncio.wait_for(page.evaluate(
+                """() => ({
+                    task: document.getElementById('task-text').textContent,
+                    connection: document.getElementById('connection').textContent,
+                    activity: [...document.querySelectorAll('#activity li')].slice(0, 8).map((li) => li.textContent),
+                })"""
+            ), 10)  # fmt: skip
+            await asyncio.wait_for(page.screenshot(path=str(REPO / "artifacts" / "ui" / "timed_out.png")), 20)
         raise AssertionError(f"{step or condition}: not within {timeout_s:.0f} s; the page showed {shown}") from None
 
 
