@@ -339,32 +339,35 @@ def run_bench(*, as_json: bool = False, scenes: int = 4, instances: int = 1, bas
     if as_json:
         print(json.dumps(out, indent=1))
         return 0
-    print(f"{'method/scenes':<26} {'recall':>7} {'precision':>9} {'t_err mm':>9} {'r_err deg':>9} {'s/scene':>8} {'points':>8}")
-    for key, s in summary.items():
-        print(f"{key:<26} {s['recall']:>7.3f} {s['precision']:>9.3f} {s['translation_error_mm']:>9.2f} "
-              f"{s['rotation_error_deg']:>9.2f} {s['seconds_per_scene']:>8.2f} {s['mean_points']:>8.0f}")
+    _print_methods(summary)
     print("Table 1 (keypoints): scene model | model pts scene pts | Harris-3D model scene | ISS model scene")
     for r in table1:
         print(f"  {r['scene']:<6} {r['model']:<14} | {r['model_points']:>6} {r['scene_points']:>7} | "
               f"{r['model_harris3d']:>6} {r['scene_harris3d']:>6} | {r['model_iss']:>6} {r['scene_iss']:>6}")
     print("Occlusion (every scene): method bucket | objects recall | detections precision")
-    for method, table in out["occlusion"].items():
-        for bucket, r in table.items():
-            recall = "-" if r["recall"] is None else f"{r['recall']:.3f}"
-            precision = "-" if r["precision"] is None else f"{r['precision']:.3f}"
-            print(f"  {method:<16} {bucket:>8} | {r['objects']:>4} {recall:>6} | {r['detections']:>4} {precision:>6}")
+    _print_occlusion(out["occlusion"])
     if "scale_out" in out:
         print(f"scale-out: {out['scale_out']}")
     if "unseen" in out:
         print("Unseen parts (telepick detect on PLY files, 5 templates per scene):")
-        for key, s in out["unseen"]["methods"].items():
-            print(f"  {key:<24} {s['recall']:>7.3f} {s['precision']:>9.3f} {s['translation_error_mm']:>9.2f} "
-                  f"{s['rotation_error_deg']:>9.2f} {s['seconds_per_scene']:>8.2f} {s['mean_points']:>8.0f}")
-        for method, table in out["unseen"]["occlusion"].items():
-            for bucket, r in table.items():
-                recall = "-" if r["recall"] is None else f"{r['recall']:.3f}"
-                print(f"  {method:<16} {bucket:>8} | {r['objects']:>4} {recall:>6} | {r['detections']:>4}")
+        _print_methods(out["unseen"]["methods"])
+        _print_occlusion(out["unseen"]["occlusion"])
     return 0
+
+
+def _print_methods(summary: dict[str, dict]) -> None:
+    print(f"{'method/scenes':<26} {'recall':>7} {'precision':>9} {'t_err mm':>9} {'r_err deg':>9} {'s/scene':>8} {'points':>8}")
+    for key, s in summary.items():
+        print(f"{key:<26} {s['recall']:>7.3f} {s['precision']:>9.3f} {s['translation_error_mm']:>9.2f} "
+              f"{s['rotation_error_deg']:>9.2f} {s['seconds_per_scene']:>8.2f} {s['mean_points']:>8.0f}")
+
+
+def _print_occlusion(occlusion: dict[str, dict]) -> None:
+    for method, table in occlusion.items():
+        for bucket, r in table.items():
+            recall = "-" if r["recall"] is None else f"{r['recall']:.3f}"
+            precision = "-" if r["precision"] is None else f"{r['precision']:.3f}"
+            print(f"  {method:<16} {bucket:>8} | {r['objects']:>4} {recall:>6} | {r['detections']:>4} {precision:>6}")
 
 
 UNSEEN_SEED = 7000  # the parts' seeds: apart from the scenes' own

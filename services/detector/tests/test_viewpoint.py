@@ -108,10 +108,12 @@ def test_bare_fused_scan_is_not_seen_from_under_the_table() -> None:
     lies on the floor, 0.4 m under the table, outside the points' bounds. From there a few
     conflicts passed it for a sensor frame's origin, and the normals, turned down towards it,
     lost every part (0 of 5)."""
+    from telepick.detector.bench import UNSEEN_SEED
     from telepick.detector.detector import Detector
     from telepick.detector.scenes import make_scene, unseen_parts
 
-    scene = make_scene(seed=2, objects=5, kind="fused", elevation_deg=55.0, meshes=unseen_parts(7002))
+    # The bench's second unseen fused scan (bench.unseen_scene("fused", 2, ...)).
+    scene = make_scene(seed=2, objects=5, kind="fused", elevation_deg=55.0, meshes=unseen_parts(UNSEEN_SEED + 2))
     prepared = Detector().prepare_scene(scene.points, colours=scene.colours)
     table_z = float(np.median(scene.points[:, 2]))
     assert prepared.viewpoint is None or prepared.viewpoint[2] > table_z + 0.2
