@@ -77,6 +77,21 @@ class DetectionConfig(_Section):
         "plane_cell_m): a layer of the support spreads over it (0.37-0.98 in the twin's scenes), parts' top faces "
         "that happen to line up do not (0.01-0.10)",
     )
+    later_plane_face: float = Field(
+        default=0.25, ge=0,
+        description="A cell of a plane after the first holding this share of the working points it could hold (of "
+        "plane_cell_m / voxel_m squared) is a part's face in the support's noisy band, and stays: the band's noise "
+        "fills 1-2 of 25, a flat part 10-36 (unless most cells are that full: a drifted copy of the support) ...",
+    )
+    later_plane_contrast: float = Field(
+        default=3.0, ge=1,
+        description="... and this x the layer's median cell (a fused scan's noise tail fills 3-6 of 25) ...",
+    )
+    later_plane_part: float = Field(
+        default=0.05, ge=0, le=1,
+        description="... in a patch of such cells covering at most this share of the first plane's area (a larger "
+        "one is a piece of a drifted copy of the support)",
+    )
     plane_cell_m: float = Field(default=0.02, gt=0, description="Cell size of a plane's covered area")
     # Keypoints.
     harris_radius_m: float = Field(default=0.012, gt=0, description="Neighbourhood of the normals' covariance")

@@ -403,8 +403,19 @@ class Detector:
                     keep = signed > c.plane_distance_m
                     keep_raw = raw.points @ plane[:3] + plane[3] > c.plane_distance_m
                 else:
+                    # The support's noisy top fills the cells of its layer sparsely; a flat part
+                    # lying in that band fills its own, and stays.
+                    lift = cloud.points @ first[:3] + first[3]
+                    above = lift > np.median(lift[inliers]) + c.plane_distance_m
+                    flat = _flat_parts(
+                        cloud.points[inliers], cloud.points[above], first, c.plane_cell_m,
+                        c.later_plane_face * (c.plane_cell_m / c.voxel_m) ** 2, c.later_plane_contrast,
+                        c.later_plane_part * first_area,
+                    )  # fmt: skip
                     keep = ~inliers
+                    keep[inliers] = flat(cloud.points[inliers])
                     keep_raw = np.abs(raw.points @ plane[:3] + plane[3]) > c.plane_distance_m
+                    keep_raw |= flat(raw.points)
                 cloud, raw = cloud.select(keep), raw.select(keep_raw)
         if c.visibility and seen_from is None and normals is None:
             seen_from = self._bare_viewpoint(everything, first)
@@ -1403,6 +1414,54 @@ def _area_cells(points: np.ndarray, plane: np.ndarray, cell_m: float) -> int:
     """How many cells of ``cell_m`` the points cover once projected onto ``plane``: its area."""
     on_plane = points - np.outer(points @ plane[:3] + plane[3], plane[:3])
     return len(unique_ints(voxel_keys(on_plane, cell_m)))
+
+
+def _flat_parts(
+    layer: np.ndarray, above: np.ndarray, plane: np.ndarray, cell_m: float, filled: float, contrast: float,
+    largest: float,
+) -> Callable[[np.ndarray], np.ndarray]:
+    """Where a layer parallel to the support (its points ``layer``) is a flat part lying in its
+    band, as a test of points: on the support's grid of ``cell_m``, in a connected patch of at
+    most ``largest`` cells that the layer fills as a surface does (``filled`` points or more, and
+    ``contrast`` x its typical cell: a fused scan's noise tail is denser), holding more of the
+    layer than of the points above it (``above``: a taller part's foot has its body over it).
+    None where most of the layer's cells are that full: it is a surface throughout (a fused
+    scan's drifted copy of the support), not a noise tail; a larger patch is a piece of such
+    a copy."""
+    from scipy import ndimage
+
+    axes = np.stack(plane_axes(plane[:3]), axis=1)
+    origin = np.floor(layer @ axes / cell_m).min(axis=0)
+
+    def cell(points: np.ndarray) -> np.ndarray:
+        return (np.floor(points @ axes / cell_m) - origin).astype(np.int64)
+
+    at = cell(layer)
+    shape = tuple(at.max(axis=0) + 1)
+    counts = np.zeros(shape, dtype=np.int64)
+    np.add.at(counts, (at[:, 0], at[:, 1]), 1)
+    typical = float(np.median(counts[counts > 0]))
+    if typical >= filled:
+        return lambda points: np.zeros(len(points), dtype=bool)
+    patches, count = ndimage.label(counts >= max(filled, contrast * typical), structure=np.ones((3, 3)))
+    over = np.zeros(shape, dtype=np.int64)
+    up = cell(above)
+    up = up[np.all((up >= 0) & (up < shape), axis=1)]
+    np.add.at(over, (up[:, 0], up[:, 1]), 1)
+    label = patches.ravel()
+    cells = np.bincount(label, minlength=count + 1)
+    flat = np.bincount(label, counts.ravel(), count + 1) > np.bincount(label, over.ravel(), count + 1)
+    flat &= cells <= largest
+    flat[0] = False  # the cells outside every patch
+
+    def test(points: np.ndarray) -> np.ndarray:
+        ij = cell(points)
+        inside = np.all((ij >= 0) & (ij < shape), axis=1)
+        out = np.zeros(len(points), dtype=bool)
+        out[inside] = flat[patches[ij[inside, 0], ij[inside, 1]]]
+        return out
+
+    return test
 
 
 def view_evidence(

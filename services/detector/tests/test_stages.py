@@ -177,6 +177,32 @@ def test_support_layers_go_and_parts_tops_in_line_stay(box_surface) -> None:
     assert np.mean(cKDTree(kept).query(tops)[0] < 0.004) > 0.9  # the top faces are all there
 
 
+def test_a_flat_part_in_the_tables_noisy_band_stays(box_surface) -> None:
+    """A far sensor's table has a noise tail above its band, a second layer (sparse, all over it)
+    that goes; a 10 mm high part lying in that layer's band fills its cells and stays, while a
+    tall part's foot there (its body above it) goes with the layer."""
+    from telepick.detector.config import DetectionConfig
+    from telepick.detector.detector import Detector
+
+    rng = np.random.default_rng(5)
+    detector = Detector(DetectionConfig(visibility=False, cluster_hypotheses=False))
+    table = _table(rng)
+    tail = table[rng.random(len(table)) < 0.03].copy()
+    tail[:, 2] = rng.uniform(0.0055, 0.009, len(tail))
+    flat_faces, _ = box_surface(np.array([0.05, 0.05, 0.01]), 0.003)
+    flat = flat_faces + [-0.1, 0.0, 0.005]
+    tall_faces, _ = box_surface(np.array([0.05, 0.05, 0.04]), 0.003)
+    tall = tall_faces + [0.1, 0.0, 0.02]
+    kept = detector.prepare_scene(np.vstack([table, tail, flat, tall])).points
+    near = cKDTree(kept)
+    top = flat[flat[:, 2] > 0.009]
+    assert np.mean(near.query(top)[0] < 0.004) > 0.9  # the flat part is all there
+    away = cKDTree(np.vstack([flat, tall])).query(kept)[0] > 0.01
+    assert np.count_nonzero(away) < 20, kept[away]  # the noise tail is gone
+    foot = tall[(tall[:, 2] > 0.004) & (tall[:, 2] < 0.009)]
+    assert np.mean(near.query(foot)[0] < 0.002) < 0.2  # the tall part's foot went with it
+
+
 def test_with_no_table_a_parts_large_face_is_no_support(box_surface) -> None:
     """Parts floating (surface samples, no table): the largest plane is a 16 x 14 cm plate's
     face, over a fifth of the points. With parts beside the plate's outline, or on both sides of

@@ -50,3 +50,18 @@ def test_detect_finds_made_up_parts_in_a_view_from_files(tmp_path: Path) -> None
         truth = next(o.world_from_object for o in scene.objects if o.name == name)
         translation, _ = _errors(pose, _closest_symmetric(pose, truth, parts[name][0], syms[name]))
         assert translation < 0.003, (name, translation)
+
+
+def test_detect_finds_a_flat_part_lying_in_the_supports_noisy_band(tmp_path: Path) -> None:
+    """View 4's cross is 11 mm high: the table's noise tail above its band is fitted as a second
+    layer 7 mm up whose band holds the cross too; the cross fills its cells there, stays, and is
+    found where it lies."""
+    scene, parts, _, answer = unseen_scene("view", 4, tmp_path)
+    flat = [o for o in scene.objects if np.ptp(parts[o.name][0][:, 2]) < 0.012]
+    assert len(flat) == 1, [(o.name, np.ptp(parts[o.name][0], axis=0)) for o in scene.objects]
+    name, truth = flat[0].name, flat[0].world_from_object
+    syms = symmetries(*parts[name])
+    poses = [np.asarray(d["pose"]) for d in answer["detections"] if d["name"] == name]
+    assert len(poses) == 1, answer
+    translation, rotation = _errors(poses[0], _closest_symmetric(poses[0], truth, parts[name][0], syms))
+    assert translation < 0.003 and rotation < 5.0, (translation, rotation)
