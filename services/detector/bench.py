@@ -15,7 +15,8 @@ N worker processes against one (shared as the service shares it: by cost, ``shar
 ships (made up per scene by :func:`~telepick.detector.scenes.unseen_parts`), detected as
 ``telepick detect`` does it: the scene (bare points) and the five parts written to PLY files and
 read back by ``detect_files`` (units inferred, templates prepared anew: its ``time_s``), every
-part a template in every scene.
+part a template in every scene; and timed again with the templates in its cache, as the CLI's
+later runs on the same templates find them (``seconds_per_scene_cached``).
 
 The per-scene times are one detector's, on ``DetectionConfig.workers`` threads (default 2).
 The scale-out runs its instances with ``workers=1`` each (one instance per core, as it is
@@ -43,6 +44,7 @@ from .offline import detect_files
 from .scenes import TwinScene, make_scene, unseen_parts
 from .sharing import deal
 from .surface import downsample
+from .template_cache import TemplateCache
 
 __all__ = ["baseline_detect", "mssd", "run_bench", "score", "symmetries", "unseen_scene"]
 
@@ -351,6 +353,9 @@ def run_bench(*, as_json: bool = False, scenes: int = 4, instances: int = 1, bas
     if "unseen" in out:
         print("Unseen parts (telepick detect on PLY files, 5 templates per scene):")
         _print_methods(out["unseen"]["methods"])
+        cached = {k: s["seconds_per_scene_cached"] for k, s in out["unseen"]["methods"].items() if "seconds_per_scene_cached" in s}
+        print("  s/scene with the templates cached (the CLI's later runs): "
+              + ", ".join(f"{k.split('/')[-1]} {v:.2f}" for k, v in cached.items()))
         _print_occlusion(out["unseen"]["occlusion"])
     return 0
 
@@ -373,11 +378,14 @@ def _print_occlusion(occlusion: dict[str, dict]) -> None:
 UNSEEN_SEED = 7000  # the parts' seeds: apart from the scenes' own
 
 
-def unseen_scene(kind: str, seed: int, folder: Path | str) -> tuple[TwinScene, dict, dict[str, str], dict]:
+def unseen_scene(
+    kind: str, seed: int, folder: Path | str, *, cache: TemplateCache | None = None
+) -> tuple[TwinScene, dict, dict[str, str], dict]:
     """One scene of made-up parts detected from files (``kind``: view, fused or cluttered, as
     the twin's): ``(scene, parts, part files, the JSON of detect_files)``. The five parts (name
     -> vertices, triangles) are written to PLY meshes and the scene to a PLY of points and
-    colours (no normals) in ``folder``."""
+    colours (no normals) in ``folder`` (:func:`_scene_file`); ``cache``: detect_files' template
+    cache (None: the templates are prepared and not kept)."""
     import open3d as o3d
 
     parts = unseen_parts(UNSEEN_SEED + seed)
@@ -393,9 +401,13 @@ def unseen_scene(kind: str, seed: int, folder: Path | str) -> tuple[TwinScene, d
         scene = make_scene(seed=seed, objects=3 + seed % 4, kind=kind, elevation_deg=35.0 + 10.0 * (seed % 4), meshes=parts)
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.points))
     cloud.colors = o3d.utility.Vector3dVector(scene.colours / 255.0)
-    scene_file = f"{folder}/scene_{kind}_{seed}.ply"
+    scene_file = _scene_file(folder, kind, seed)
     o3d.io.write_point_cloud(scene_file, cloud)
-    return scene, parts, files, detect_files(scene_file, sorted(files.items()))
+    return scene, parts, files, detect_files(scene_file, sorted(files.items()), cache=cache)
+
+
+def _scene_file(folder: Path | str, kind: str, seed: int) -> str:
+    return f"{folder}/scene_{kind}_{seed}.ply"
 
 
 def _unseen(scenes: int, baseline: bool) -> dict:
@@ -405,14 +417,20 @@ def _unseen(scenes: int, baseline: bool) -> dict:
     rows: dict[str, dict] = {}
     scored: dict[str, list[dict]] = {}
     with tempfile.TemporaryDirectory(prefix="telepick-unseen-") as tmp:
+        # As the CLI runs: its template cache is on by default, so only its first run on a
+        # set of templates prepares them (timed both ways; the second run must find the same).
+        cache = TemplateCache(Path(tmp) / "templates")
         for kind in ("view", "fused", "cluttered"):
             for seed in range(scenes):
-                scene, parts, files, answer = unseen_scene(kind, seed, tmp)
+                scene, parts, files, answer = unseen_scene(kind, seed, tmp, cache=cache)
+                again = detect_files(_scene_file(tmp, kind, seed), sorted(files.items()), cache=cache)
+                if [(d["name"], d["pose"]) for d in again["detections"]] != [(d["name"], d["pose"]) for d in answer["detections"]]:
+                    print(f"unseen {kind} {seed}: the cached templates found other poses than the prepared ones")
                 found = [(d["name"], np.asarray(d["pose"])) for d in answer["detections"]]
                 vertices = {name: v for name, (v, _) in parts.items()}
                 syms = {name: symmetries(v, t) for name, (v, t) in parts.items()}
                 result = score(scene, found, vertices, syms)
-                _add(rows, f"ours/unseen_{kind}", result, answer["time_s"], len(scene.points))
+                _add(rows, f"ours/unseen_{kind}", result, answer["time_s"], len(scene.points), cached=again["time_s"])
                 scored.setdefault("ours", []).append(result)
                 if baseline:
                     models = {name: load_model(file) for name, file in sorted(files.items())}
@@ -425,17 +443,20 @@ def _unseen(scenes: int, baseline: bool) -> dict:
             "occlusion": {method: occlusion_table(results) for method, results in scored.items()}}
 
 
-def _add(rows: dict, key: str, result: dict, seconds: float, points: int) -> None:
+def _add(rows: dict, key: str, result: dict, seconds: float, points: int, *, cached: float | None = None) -> None:
     row = rows.setdefault(key, {"truth": 0, "detections": 0, "correct": 0, "errors": [], "seconds": [], "points": []})
     for k in ("truth", "detections", "correct"):
         row[k] += result[k]
     row["errors"].extend(result["errors"])
     row["seconds"].append(seconds)
     row["points"].append(points)
+    if cached is not None:
+        row.setdefault("cached_seconds", []).append(cached)
 
 
 def _summary(row: dict) -> dict:
     errors = np.array(row["errors"]) if row["errors"] else np.full((1, 2), np.nan)
+    cached = {"seconds_per_scene_cached": float(np.mean(row["cached_seconds"]))} if "cached_seconds" in row else {}
     return {
         "recall": row["correct"] / max(row["truth"], 1),
         "precision": row["correct"] / max(row["detections"], 1),
@@ -444,4 +465,4 @@ def _summary(row: dict) -> dict:
         "seconds_per_scene": float(np.mean(row["seconds"])),
         "mean_points": float(np.mean(row["points"])),
         "scenes": len(row["seconds"]),
-    }
+    } | cached
