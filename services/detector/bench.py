@@ -27,6 +27,7 @@ an instance's own threads.
 from __future__ import annotations
 
 import json
+import logging
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -47,6 +48,8 @@ from .surface import downsample
 from .template_cache import TemplateCache
 
 __all__ = ["baseline_detect", "mssd", "run_bench", "score", "symmetries", "unseen_scene"]
+
+log = logging.getLogger("telepick.detector")
 
 
 def symmetries(vertices: np.ndarray, triangles: np.ndarray | None = None, *, tolerance: float = 0.015,
@@ -425,7 +428,7 @@ def _unseen(scenes: int, baseline: bool) -> dict:
                 scene, parts, files, answer = unseen_scene(kind, seed, tmp, cache=cache)
                 again = detect_files(_scene_file(tmp, kind, seed), sorted(files.items()), cache=cache)
                 if [(d["name"], d["pose"]) for d in again["detections"]] != [(d["name"], d["pose"]) for d in answer["detections"]]:
-                    print(f"unseen {kind} {seed}: the cached templates found other poses than the prepared ones")
+                    log.warning("unseen %s %d: the cached templates found other poses than the prepared ones", kind, seed)
                 found = [(d["name"], np.asarray(d["pose"])) for d in answer["detections"]]
                 vertices = {name: v for name, (v, _) in parts.items()}
                 syms = {name: symmetries(v, t) for name, (v, t) in parts.items()}
