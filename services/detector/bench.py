@@ -47,7 +47,7 @@ from .sharing import deal
 from .surface import downsample
 from .template_cache import TemplateCache
 
-__all__ = ["baseline_detect", "mssd", "run_bench", "score", "symmetries", "unseen_scene"]
+__all__ = ["baseline_detect", "bench_scene", "mssd", "run_bench", "score", "symmetries", "unseen_scene"]
 
 log = logging.getLogger("telepick.detector")
 
@@ -252,6 +252,19 @@ SCALE_OUT_REPEATS = 3
 SCALE_OUT_WORKERS = 1  # threads per scale-out instance: one instance per core
 
 
+def bench_scene(kind: str, seed: int, *, meshes: dict[str, tuple[np.ndarray, np.ndarray]] | None = None) -> TwinScene:
+    """The bench's scene ``seed`` of a kind: a single view or a fused scan of 3-8 shipped parts
+    (3-6 of the five ``meshes`` when given) seen from 35-65 deg, or a cluttered view, 4-7 (4-6)
+    of them packed and seen from 25-35 deg: 0-60% occlusion (scenes.py)."""
+    shipped = meshes is None
+    if kind == "cluttered":
+        objects = 4 + seed % (4 if shipped else 3)
+        return make_scene(seed=seed, objects=objects, kind="view", elevation_deg=25.0 + 5.0 * (seed % 3),
+                          clutter=True, meshes=meshes)  # fmt: skip
+    objects = 3 + seed % (6 if shipped else 4)
+    return make_scene(seed=seed, objects=objects, kind=kind, elevation_deg=35.0 + 10.0 * (seed % 4), meshes=meshes)
+
+
 def _detect_share(args: tuple) -> float:
     """One worker's share of a request: prepare and detect its templates (for --instances);
     the CPU time it took."""
@@ -277,13 +290,7 @@ def run_bench(*, as_json: bool = False, scenes: int = 4, instances: int = 1, bas
     scored: dict[str, list[dict]] = {}
     for kind in ("view", "fused", "cluttered"):
         for seed in range(scenes):
-            if kind == "cluttered":  # packed, seen from low: 0-60% occlusion (scenes.py)
-                scene = make_scene(seed=seed, objects=4 + seed % 4, kind="view",
-                                   elevation_deg=25.0 + 5.0 * (seed % 3), clutter=True)
-            else:
-                objects = 3 + seed % 6
-                elevation = 35.0 + 10.0 * (seed % 4)
-                scene = make_scene(seed=seed, objects=objects, kind=kind, elevation_deg=elevation)
+            scene = bench_scene(kind, seed)
             names = sorted({o.name for o in scene.objects})
             start = time.perf_counter()
             prepared = detector.prepare_scene(scene.points, colours=scene.colours, normals=scene.normals)
@@ -397,11 +404,7 @@ def unseen_scene(
         files[name] = f"{folder}/{name}.ply"
         mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles))
         o3d.io.write_triangle_mesh(files[name], mesh)
-    if kind == "cluttered":  # packed and seen from low, as the twin's cluttered views
-        scene = make_scene(seed=seed, objects=4 + seed % 3, kind="view", elevation_deg=25.0 + 5.0 * (seed % 3),
-                           clutter=True, meshes=parts)  # fmt: skip
-    else:
-        scene = make_scene(seed=seed, objects=3 + seed % 4, kind=kind, elevation_deg=35.0 + 10.0 * (seed % 4), meshes=parts)
+    scene = bench_scene(kind, seed, meshes=parts)
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.points))
     cloud.colors = o3d.utility.Vector3dVector(scene.colours / 255.0)
     scene_file = _scene_file(folder, kind, seed)

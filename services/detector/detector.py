@@ -1431,34 +1431,35 @@ def _flat_parts(
     from scipy import ndimage
 
     axes = np.stack(plane_axes(plane[:3]), axis=1)
-    origin = np.floor(layer @ axes / cell_m).min(axis=0)
+    grid = np.floor(layer @ axes / cell_m)
+    origin = grid.min(axis=0)
+    shape = (grid.max(axis=0) - origin + 1).astype(np.int64)
 
-    def cell(points: np.ndarray) -> np.ndarray:
-        return (np.floor(points @ axes / cell_m) - origin).astype(np.int64)
+    def cells(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The points' cells on the layer's grid ``(rows, columns)``, and which fall on it."""
+        ij = (np.floor(points @ axes / cell_m) - origin).astype(np.int64)
+        inside = np.all((ij >= 0) & (ij < shape), axis=1)
+        return ij[inside].T, inside
 
-    at = cell(layer)
-    shape = tuple(at.max(axis=0) + 1)
-    counts = np.zeros(shape, dtype=np.int64)
-    np.add.at(counts, (at[:, 0], at[:, 1]), 1)
+    def tally(points: np.ndarray) -> np.ndarray:
+        counts = np.zeros(shape, dtype=np.int64)
+        np.add.at(counts, tuple(cells(points)[0]), 1)
+        return counts
+
+    counts = tally(layer)
     typical = float(np.median(counts[counts > 0]))
     if typical >= filled:
         return lambda points: np.zeros(len(points), dtype=bool)
     patches, count = ndimage.label(counts >= max(filled, contrast * typical), structure=np.ones((3, 3)))
-    over = np.zeros(shape, dtype=np.int64)
-    up = cell(above)
-    up = up[np.all((up >= 0) & (up < shape), axis=1)]
-    np.add.at(over, (up[:, 0], up[:, 1]), 1)
     label = patches.ravel()
-    cells = np.bincount(label, minlength=count + 1)
-    flat = np.bincount(label, counts.ravel(), count + 1) > np.bincount(label, over.ravel(), count + 1)
-    flat &= cells <= largest
+    flat = np.bincount(label, counts.ravel(), count + 1) > np.bincount(label, tally(above).ravel(), count + 1)
+    flat &= np.bincount(label, minlength=count + 1) <= largest
     flat[0] = False  # the cells outside every patch
 
     def test(points: np.ndarray) -> np.ndarray:
-        ij = cell(points)
-        inside = np.all((ij >= 0) & (ij < shape), axis=1)
+        ij, inside = cells(points)
         out = np.zeros(len(points), dtype=bool)
-        out[inside] = flat[patches[ij[inside, 0], ij[inside, 1]]]
+        out[inside] = flat[patches[tuple(ij)]]
         return out
 
     return test
