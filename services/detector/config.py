@@ -62,6 +62,23 @@ class DetectionConfig(_Section):
         "ratio of what stands on it (on a table: 0; faces that line up across floating parts: 0.06-4); "
         "else no plane is removed",
     )
+    support_layer: float = Field(
+        default=0.1, ge=0,
+        description="A layer parallel to the first plane beyond its band, covering this share of its area or more, "
+        "is no part (a table's underside in a mesh sampled all round: 1.0; the floor seen past a table's edge: "
+        "0.17-0.37; parts' top faces: 0.03): it is not counted in finding the side the parts stand on, and it "
+        "is the support when the parts stand over it",
+    )
+    support_layer_min_m2: float = Field(
+        default=0.04, ge=0,
+        description="... and this area or more (a part's face, parallel to another's in a scene with no table, is "
+        "no such layer)",
+    )
+    support_layer_fill: float = Field(
+        default=0.6, ge=0,
+        description="... when it fills this share of its outline (cells of plane_cell_m: a table's top 1.1; the top "
+        "faces of parts in line across a fused scan's table 0.26)",
+    )
     support_edge_m: float = Field(
         default=0.008, ge=0,
         description="... counting only what lies this far in from the outline's edge: a table's sides, seen past "

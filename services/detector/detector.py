@@ -381,23 +381,18 @@ class Detector:
                     break
                 if first is None:
                     # Turned towards what stands on it; everything below it goes too.
-                    # Counted beyond the support's noisy layers (a fused scan's table is a few mm
-                    # thick, and there are more of those points below the fit than objects above).
+                    plane, depth, solid = _support_face(cloud.points, plane, inliers, c)
                     signed = cloud.points @ plane[:3] + plane[3]
                     far = 3 * c.plane_distance_m
-                    below, above = np.count_nonzero(signed < -far), np.count_nonzero(signed > far)
-                    if below == above:  # nothing that tall: what stands beyond the band at all
-                        below = np.count_nonzero(signed < -c.plane_distance_m)
-                        above = np.count_nonzero(signed > c.plane_distance_m)
-                    if below > above:
-                        plane, signed = -plane, -signed
                     beyond, behind = _within_outline(
-                        cloud.points[inliers], plane, cloud.points[signed > far], cloud.points[signed < -far]
+                        cloud.points[inliers], plane, cloud.points[signed > far], cloud.points[(signed < -far) & ~solid]
                     )
                     # A table's sides hang at its edge; a part under a floating face lies within it.
                     over, under = beyond > 0, behind > c.support_edge_m
                     if over.sum() < c.support_min_over * len(over) or under.sum() > c.support_max_below * over.sum():
                         break  # no table: a part's face (or faces lined up across parts), parts all round
+                    plane, signed = np.r_[plane[:3], plane[3] - depth], signed - depth  # the layer the parts stand on
+                    inliers = np.abs(signed) < c.plane_distance_m
                     first = plane
                     first_area = _area_cells(cloud.points[inliers], first, c.plane_cell_m)
                     keep = signed > c.plane_distance_m
@@ -1408,6 +1403,74 @@ def _within_outline(support: np.ndarray, plane: np.ndarray, *point_sets: np.ndar
         return [np.full(len(points), -np.inf) for points in point_sets]
     edges = outline.equations  # unit outward normals: a point's signed distance to each edge
     return [-((points @ axes) @ edges[:, :2].T + edges[:, 2]).max(axis=1, initial=-np.inf) for points in point_sets]
+
+
+def _support_face(
+    points: np.ndarray, plane: np.ndarray, inliers: np.ndarray, config: DetectionConfig
+) -> tuple[np.ndarray, float, np.ndarray]:
+    """The plane found turned towards what stands on it, and where the support is: ``(plane,
+    depth, solid)``.
+
+    Large layers parallel to the plane found, beyond its noisy band (``support_layer`` x its
+    area, and ``support_layer_min_m2``, or more), are no parts: the table's underside when a
+    mesh is sampled all round, the floor seen past the table's edge. Nothing stands on those,
+    so what stands on the plane is counted without them. It is counted beyond the band: a fused
+    scan's table is a few mm thick, and more of its points lie below the fit than objects above.
+    ``solid`` marks the points of the layers that fill their outline (``support_layer_fill``:
+    an underside, not the floor's strips or a table's rim) and of the slab between them and the
+    plane (the table's sides), which are not counted either.
+
+    The plane found may itself be the underside or the floor. Then a solid layer on the parts'
+    side holds what stands beyond it over its outline (``support_min_over``), and the support
+    is the farthest such layer. ``depth`` is how far beyond the plane found the support lies
+    (0: the plane itself); what lies between goes with the support.
+    """
+    distance, far = config.plane_distance_m, 3 * config.plane_distance_m
+    signed = points @ plane[:3] + plane[3]
+    least = max(
+        config.support_layer * _area_cells(points[inliers], plane, config.plane_cell_m),
+        config.support_layer_min_m2 / config.plane_cell_m**2,
+    )
+    layers, solid, offsets = np.zeros(len(points), dtype=bool), np.zeros(len(points), dtype=bool), []
+    away = np.flatnonzero(np.abs(signed) > far)
+    bins = np.floor(signed[away] / (2 * distance)).astype(np.int64)
+    values, counts = np.unique(bins, return_counts=True)
+    for i in np.argsort(-counts, kind="stable")[:8]:  # the densest bins (a cell of a layer holds a point or more)
+        if counts[i] < least:
+            break
+        offset = float(np.median(signed[away[bins == values[i]]]))
+        on = np.abs(signed - offset) < distance
+        if layers[on].any() or _area_cells(points[on], plane, config.plane_cell_m) < least:
+            continue
+        layers |= on
+        if _fill(points[on], plane, config.plane_cell_m) >= config.support_layer_fill:
+            solid |= on | (signed * np.sign(offset) > 0) & (np.abs(signed) < abs(offset))  # with the slab between
+            offsets.append(offset)
+    rest = ~(layers | solid)
+    below, above = np.count_nonzero((signed < -far) & rest), np.count_nonzero((signed > far) & rest)
+    if below == above:  # nothing that tall: what stands beyond the band at all
+        below = np.count_nonzero((signed < -distance) & rest)
+        above = np.count_nonzero((signed > distance) & rest)
+    if below > above:
+        plane, signed, offsets = -plane, -signed, [-o for o in offsets]
+    depth = 0.0
+    for offset in sorted(o for o in offsets if o > 0):
+        standing = points[(signed > offset + far) & rest]
+        on = np.abs(signed - offset) < distance
+        if len(standing) and np.mean(_within_outline(points[on], plane, standing)[0] > 0) >= config.support_min_over:
+            depth = offset
+    return plane, depth, solid
+
+
+def _fill(points: np.ndarray, plane: np.ndarray, cell_m: float) -> float:
+    """How much of its outline (convex hull) on ``plane`` a layer's cells of ``cell_m`` cover:
+    near 1 for a table top (its cells' edges reach past the outline), under 0.3 for the top
+    faces of parts that line up across the table."""
+    try:
+        hull = ConvexHull(points @ np.column_stack(plane_axes(plane[:3]))).volume  # in 2D: the area
+    except QhullError:
+        return 0.0
+    return _area_cells(points, plane, cell_m) * cell_m**2 / max(hull, 1e-12)
 
 
 def _area_cells(points: np.ndarray, plane: np.ndarray, cell_m: float) -> int:

@@ -251,6 +251,52 @@ def test_a_table_whose_sides_are_seen_is_still_the_support(box_surface) -> None:
     assert at_the_edge.plane is None
 
 
+def test_a_table_sampled_all_round_goes_with_its_underside_whichever_plane_is_found(box_surface) -> None:
+    """A scene sampled from meshes (not seen by a sensor): a 40 x 40 x 3 cm table slab, every
+    face sampled, with three cubes on it, and then a 1 x 1 m floor 30 cm under it too. The
+    table's underside holds more points than the cubes above its top, and the floor more than
+    the top: the parts stand on the top all the same, so the top is the support, the slab (and
+    the floor) go, and the cubes stay whole."""
+    from telepick.detector.config import DetectionConfig
+    from telepick.detector.detector import Detector
+
+    rng = np.random.default_rng(6)
+    slab, _ = box_surface(np.array([0.4, 0.4, 0.03]), 0.003)
+    cube, _ = box_surface(np.array([0.04, 0.04, 0.04]), 0.003)
+    parts = np.vstack([cube + [x, y, 0.02] for x, y in ((-0.1, 0.0), (0.1, 0.05), (0.0, -0.12))])
+    g = np.arange(-0.5, 0.5, 0.004)
+    floor = np.c_[np.repeat(g, len(g)), np.tile(g, len(g)), np.full(len(g) ** 2, -0.3)]
+    checked = DetectionConfig(visibility=False, cluster_hypotheses=False)
+    for support in (slab - [0, 0, 0.015], np.vstack([slab - [0, 0, 0.015], floor])):
+        points = np.vstack([support, parts]) + rng.normal(0, 0.0005, (len(support) + len(parts), 3))
+        scene = Detector(checked).prepare_scene(points)
+        assert scene.plane is not None and scene.plane[2] > 0.99 and abs(scene.plane[3]) < 0.002
+        standing = parts[parts[:, 2] > 2 * checked.plane_distance_m]
+        assert np.mean(cKDTree(scene.points).query(standing)[0] < 0.005) > 0.95  # the parts all kept
+        assert np.all(scene.points[:, 2] > 0.0)  # and nothing of the slab or the floor
+
+
+def test_a_floor_seen_past_the_tables_edge_is_not_what_stands_on_it(box_world, ray_cast) -> None:
+    """A view (from 80 cm) of a 60 x 60 x 2 cm table with three boxes on it, and of the floor 70 cm under it
+    past its edges: more of the floor is seen than of the boxes, and it lies outside the table's
+    outline. The table is the support, turned up to the boxes, which stay."""
+    from telepick.detector.config import DetectionConfig
+    from telepick.detector.detector import Detector
+
+    boxes = [((0.6, 0.6, 0.02), (0.0, 0.0, -0.01)), ((1.6, 1.6, 0.02), (0.0, 0.0, -0.71))]
+    boxes += [((0.05, 0.04, 0.03), (x, y, 0.015)) for x, y in ((-0.06, 0.0), (0.05, 0.04), (0.02, -0.07))]
+    rng = np.random.default_rng(7)
+    eye = 0.8 * np.array([np.cos(0.55), 0.0, np.sin(0.55)])
+    points, _ = ray_cast(box_world(boxes), eye, fov_deg=55.0, noise=lambda t: rng.normal(0, 0.0005, t.shape))
+    checked = DetectionConfig(visibility=False, cluster_hypotheses=False)
+    assert np.count_nonzero(points[:, 2] < -0.3) > np.count_nonzero(points[:, 2] > 0.015)  # more floor than boxes
+    scene = Detector(checked).prepare_scene(points)
+    assert scene.plane is not None and scene.plane[2] > 0.99 and abs(scene.plane[3]) < 0.002
+    standing = points[(points[:, 2] > 2 * checked.plane_distance_m)]
+    assert np.mean(cKDTree(scene.points).query(standing)[0] < 0.005) > 0.95  # the boxes all kept
+    assert np.mean(scene.points[:, 2] > 0.0) > 0.99  # and next to nothing of the table or the floor
+
+
 def test_a_fused_scan_of_a_table_seen_from_all_round_is_still_the_support(box_world, ray_cast) -> None:
     """A 60 x 50 x 2 cm table slab with three boxes on it, seen from four sides and merged: every
     side of the slab is seen, and the noisy top reaches past its edge, so the sides' points lie a

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from telepick.detector.bench import _closest_symmetric, _errors, score, symmetries, unseen_scene
 from telepick.detector.scenes import unseen_parts
@@ -65,3 +66,48 @@ def test_detect_finds_a_flat_part_lying_in_the_supports_noisy_band(tmp_path: Pat
     assert len(poses) == 1, answer
     translation, rotation = _errors(poses[0], _closest_symmetric(poses[0], truth, parts[name][0], syms))
     assert translation < 0.003 and rotation < 5.0, (translation, rotation)
+
+
+def test_detect_finds_made_up_parts_in_a_scene_sampled_from_meshes(tmp_path: Path) -> None:
+    """A scene made the way a check with its own meshes may make it: the surfaces of a table
+    slab (every face, its underside too) and of three made-up parts on it, sampled at random,
+    no sensor, no normals. Each part is found once, within 3 mm of where it was put."""
+    import open3d as o3d
+
+    from telepick.detector.offline import detect_files
+    from telepick.objectdb.files import sample_surface
+    from telepick.robot.world import box_mesh
+
+    parts = unseen_parts(31)
+    files = {}
+    for name, (vertices, triangles) in parts.items():
+        files[name] = tmp_path / f"{name}.ply"
+        mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles))
+        o3d.io.write_triangle_mesh(str(files[name]), mesh)
+    rng = np.random.default_rng(2)
+    table_vertices, table_triangles = box_mesh((0.5, 0.5, 0.03))
+    meshes, truth = [(table_vertices - [0, 0, 0.015], table_triangles)], {}
+    for name, (x, y) in zip(sorted(parts)[:3], ((-0.12, -0.05), (0.1, -0.08), (0.0, 0.12)), strict=True):
+        vertices, triangles = parts[name]
+        pose = np.eye(4)
+        pose[:3, :3] = Rotation.from_euler("z", rng.uniform(0, 360), degrees=True).as_matrix()
+        pose[:3, 3] = [x, y, -vertices[:, 2].min()]
+        truth[name] = pose
+        meshes.append((vertices @ pose[:3, :3].T + pose[:3, 3], triangles))
+    points = np.vstack([sample_surface(v, t, count=int(4e5 * _area(v, t)), seed=i)[0] for i, (v, t) in enumerate(meshes)])
+    points += rng.normal(0, 0.0003, points.shape)
+    scene_file = tmp_path / "sampled.ply"
+    o3d.io.write_point_cloud(str(scene_file), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)))
+    answer = detect_files(scene_file, sorted(files.items()))
+    found = {d["name"]: np.asarray(d["pose"]) for d in answer["detections"]}
+    assert len(found) == len(answer["detections"]) == 3 and set(found) == set(truth), answer
+    for name, pose in found.items():
+        vertices = parts[name][0]
+        closest = _closest_symmetric(pose, truth[name], vertices, symmetries(*parts[name]))
+        translation, _ = _errors(pose, closest)
+        assert translation < 0.003, (name, translation)
+
+
+def _area(vertices: np.ndarray, triangles: np.ndarray) -> float:
+    a, b, c = (vertices[triangles[:, i]] for i in range(3))
+    return float(np.linalg.norm(np.cross(b - a, c - a), axis=1).sum() / 2)
