@@ -74,11 +74,13 @@ class DetectionConfig(_Section):
         description="... and this area or more (a part's face, parallel to another's in a scene with no table, is "
         "no such layer)",
     )
-    support_layer_fill: float = Field(
+    support_fill: float = Field(
         default=0.6, ge=0,
-        description="... when it fills this share of its outline (cells of plane_cell_m: a table's top 1.1; the top "
-        "faces of parts in line across a fused scan's table 0.26)",
+        description="The first plane is a support only when its points cover this share of its outline (cells of "
+        "support_fill_cell_m; the twin's tables 0.90-1.0), and a layer beyond its band is solid when it does (a "
+        "table's underside): parts' faces in line across a scene with no table cover 0.27-0.48",
     )
+    support_fill_cell_m: float = Field(default=0.01, gt=0, description="Cell size of how much a plane covers its outline")
     support_edge_m: float = Field(
         default=0.008, ge=0,
         description="... counting only what lies this far in from the outline's edge: a table's sides, seen past "

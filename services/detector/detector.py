@@ -389,7 +389,11 @@ class Detector:
                     )
                     # A table's sides hang at its edge; a part under a floating face lies within it.
                     over, under = beyond > 0, behind > c.support_edge_m
-                    if over.sum() < c.support_min_over * len(over) or under.sum() > c.support_max_below * over.sum():
+                    if (
+                        over.sum() < c.support_min_over * len(over)
+                        or under.sum() > c.support_max_below * over.sum()
+                        or _fill(cloud.points[inliers], plane, c.support_fill_cell_m) < c.support_fill
+                    ):
                         break  # no table: a part's face (or faces lined up across parts), parts all round
                     plane, signed = np.r_[plane[:3], plane[3] - depth], signed - depth  # the layer the parts stand on
                     inliers = np.abs(signed) < c.plane_distance_m
@@ -1416,7 +1420,7 @@ def _support_face(
     mesh is sampled all round, the floor seen past the table's edge. Nothing stands on those,
     so what stands on the plane is counted without them. It is counted beyond the band: a fused
     scan's table is a few mm thick, and more of its points lie below the fit than objects above.
-    ``solid`` marks the points of the layers that fill their outline (``support_layer_fill``:
+    ``solid`` marks the points of the layers that fill their outline (``support_fill``:
     an underside, not the floor's strips or a table's rim) and of the slab between them and the
     plane (the table's sides), which are not counted either.
 
@@ -1443,7 +1447,7 @@ def _support_face(
         if layers[on].any() or _area_cells(points[on], plane, config.plane_cell_m) < least:
             continue
         layers |= on
-        if _fill(points[on], plane, config.plane_cell_m) >= config.support_layer_fill:
+        if _fill(points[on], plane, config.support_fill_cell_m) >= config.support_fill:
             solid |= on | (signed * np.sign(offset) > 0) & (np.abs(signed) < abs(offset))  # with the slab between
             offsets.append(offset)
     rest = ~(layers | solid)
@@ -1463,9 +1467,9 @@ def _support_face(
 
 
 def _fill(points: np.ndarray, plane: np.ndarray, cell_m: float) -> float:
-    """How much of its outline (convex hull) on ``plane`` a layer's cells of ``cell_m`` cover:
-    near 1 for a table top (its cells' edges reach past the outline), under 0.3 for the top
-    faces of parts that line up across the table."""
+    """How much of their outline (convex hull) on ``plane`` the points' cells of ``cell_m``
+    cover: about 1 for a table top (its cells' edges reach past the outline), under half for
+    faces of parts that line up across a scene."""
     try:
         hull = ConvexHull(points @ np.column_stack(plane_axes(plane[:3]))).volume  # in 2D: the area
     except QhullError:

@@ -223,6 +223,30 @@ def test_with_no_table_a_parts_large_face_is_no_support(box_surface) -> None:
         assert cut.plane is not None and np.mean(cKDTree(cut.points).query(points)[0] < 0.005) < 0.8
 
 
+def test_parts_resting_on_nothing_have_their_bottoms_in_one_plane_and_it_is_no_support() -> None:
+    """Five made-up parts sampled from their meshes as they would rest on a floor, with no
+    floor or table in the scene: their bottom faces lie in one plane, a fifth of the points,
+    and every part stands over its outline. Those faces cover under half of it, so it is no
+    support, and the parts are kept whole (taken for one, it cut a quarter of them away)."""
+    from telepick.detector.config import DetectionConfig
+    from telepick.detector.detector import Detector
+    from telepick.detector.scenes import unseen_parts
+
+    places = ((-0.12, -0.1), (0.1, -0.12), (0.0, 0.12), (-0.13, 0.1), (0.13, 0.08))
+    parts = unseen_parts(2)
+    points = np.vstack([
+        sample_surface(v, t, count=3000, seed=i)[0] + [x, y, -v[:, 2].min()]
+        for i, ((v, t), (x, y)) in enumerate(zip((parts[name] for name in sorted(parts)), places, strict=True))
+    ])  # fmt: skip
+    assert np.mean(np.abs(points[:, 2]) < 1e-9) > 0.15
+    checked = DetectionConfig(visibility=False, cluster_hypotheses=False)
+    scene = Detector(checked).prepare_scene(points)
+    assert scene.plane is None
+    assert np.all(cKDTree(scene.points).query(points)[0] < 0.005)  # every part kept whole
+    uncovered = Detector(checked.model_copy(update={"support_fill": 0.0})).prepare_scene(points)
+    assert uncovered.plane is not None and np.mean(cKDTree(uncovered.points).query(points)[0] < 0.005) < 0.9
+
+
 def test_a_table_whose_sides_are_seen_is_still_the_support(box_surface) -> None:
     """A 2 cm thick table seen past its rim: the two sides towards the camera hang below the
     top's plane, at the top's outline. They are its edge, not parts under a floating face, so
