@@ -67,7 +67,7 @@ class DetectionConfig(_Section):
         description="A layer parallel to the first plane beyond its band, covering this share of its area or more, "
         "is no part (a table's underside in a mesh sampled all round: 1.0; the floor seen past a table's edge: "
         "0.17-0.37; parts' top faces: 0.03): it is not counted in finding the side the parts stand on, and it "
-        "is the support when the parts stand over it",
+        "is the support when it fills its outline (support_fill) and the parts stand over it",
     )
     support_layer_min_m2: float = Field(
         default=0.04, ge=0,
