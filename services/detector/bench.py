@@ -47,7 +47,7 @@ from .sharing import deal
 from .surface import downsample
 from .template_cache import TemplateCache
 
-__all__ = ["baseline_detect", "bench_scene", "mssd", "run_bench", "score", "symmetries", "unseen_scene"]
+__all__ = ["baseline_detect", "bench_scene", "mssd", "run_bench", "score", "symmetries", "unseen_scene", "write_parts"]
 
 log = logging.getLogger("telepick.detector")
 
@@ -399,17 +399,25 @@ def unseen_scene(
     import open3d as o3d
 
     parts = unseen_parts(UNSEEN_SEED + seed)
-    files = {}
-    for name, (vertices, triangles) in parts.items():
-        files[name] = f"{folder}/{name}.ply"
-        mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles))
-        o3d.io.write_triangle_mesh(files[name], mesh)
+    files = write_parts(parts, folder)
     scene = bench_scene(kind, seed, meshes=parts)
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.points))
     cloud.colors = o3d.utility.Vector3dVector(scene.colours / 255.0)
     scene_file = _scene_file(folder, kind, seed)
     o3d.io.write_point_cloud(scene_file, cloud)
     return scene, parts, files, detect_files(scene_file, sorted(files.items()), cache=cache)
+
+
+def write_parts(parts: dict[str, tuple[np.ndarray, np.ndarray]], folder: Path | str) -> dict[str, str]:
+    """Each part (name -> vertices, triangles) written to ``folder/NAME.ply``: name -> file."""
+    import open3d as o3d
+
+    files = {}
+    for name, (vertices, triangles) in parts.items():
+        files[name] = f"{folder}/{name}.ply"
+        mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles))
+        o3d.io.write_triangle_mesh(files[name], mesh)
+    return files
 
 
 def _scene_file(folder: Path | str, kind: str, seed: int) -> str:

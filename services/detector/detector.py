@@ -1435,7 +1435,8 @@ def _support_face(
         config.support_layer * _area_cells(points[inliers], plane, config.plane_cell_m),
         config.support_layer_min_m2 / config.plane_cell_m**2,
     )
-    layers, solid, offsets = np.zeros(len(points), dtype=bool), np.zeros(len(points), dtype=bool), []
+    layers, solid = np.zeros(len(points), dtype=bool), np.zeros(len(points), dtype=bool)
+    faces: list[tuple[float, np.ndarray]] = []  # the solid layers: (offset, their points)
     away = np.flatnonzero(np.abs(signed) > far)
     bins = np.floor(signed[away] / (2 * distance)).astype(np.int64)
     values, counts = np.unique(bins, return_counts=True)
@@ -1449,18 +1450,17 @@ def _support_face(
         layers |= on
         if _fill(points[on], plane, config.support_fill_cell_m) >= config.support_fill:
             solid |= on | (signed * np.sign(offset) > 0) & (np.abs(signed) < abs(offset))  # with the slab between
-            offsets.append(offset)
+            faces.append((offset, on))
     rest = ~(layers | solid)
     below, above = np.count_nonzero((signed < -far) & rest), np.count_nonzero((signed > far) & rest)
     if below == above:  # nothing that tall: what stands beyond the band at all
         below = np.count_nonzero((signed < -distance) & rest)
         above = np.count_nonzero((signed > distance) & rest)
     if below > above:
-        plane, signed, offsets = -plane, -signed, [-o for o in offsets]
+        plane, signed, faces = -plane, -signed, [(-offset, on) for offset, on in faces]
     depth = 0.0
-    for offset in sorted(o for o in offsets if o > 0):
+    for offset, on in sorted((face for face in faces if face[0] > 0), key=lambda face: face[0]):
         standing = points[(signed > offset + far) & rest]
-        on = np.abs(signed - offset) < distance
         if len(standing) and np.mean(_within_outline(points[on], plane, standing)[0] > 0) >= config.support_min_over:
             depth = offset
     return plane, depth, solid

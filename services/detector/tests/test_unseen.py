@@ -7,7 +7,14 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from telepick.detector.bench import _closest_symmetric, _errors, score, symmetries, unseen_scene
+from telepick.detector.bench import (
+    _closest_symmetric,
+    _errors,
+    score,
+    symmetries,
+    unseen_scene,
+    write_parts,
+)
 from telepick.detector.scenes import unseen_parts
 from telepick.robot.assets import object_catalogue
 
@@ -79,11 +86,7 @@ def test_detect_finds_made_up_parts_in_a_scene_sampled_from_meshes(tmp_path: Pat
     from telepick.robot.world import box_mesh
 
     parts = unseen_parts(31)
-    files = {}
-    for name, (vertices, triangles) in parts.items():
-        files[name] = tmp_path / f"{name}.ply"
-        mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles))
-        o3d.io.write_triangle_mesh(str(files[name]), mesh)
+    files = write_parts(parts, tmp_path)
     rng = np.random.default_rng(2)
     table_vertices, table_triangles = box_mesh((0.5, 0.5, 0.03))
     meshes, truth = [(table_vertices - [0, 0, 0.015], table_triangles)], {}
