@@ -298,6 +298,22 @@ class DetectionConfig(_Section):
     cluster_share_gap: float = Field(
         default=0.1, ge=0, le=1, description="Refined only within this of the best coarse pose's cluster share"
     )
+    thin_wall_m: float = Field(
+        default=0.012, ge=0,
+        description="Single views: model points on walls thinner than this that face away from the sensor are left out "
+        "of a packed pose's ICP, and of a retried cluster fit (thin_retry_share): a thin plate's back face, that near "
+        "behind the seen front, pulls the fit onto it (0: none left out)",
+    )
+    sensor_side_slack: float = Field(
+        default=0.2, ge=0, le=1,
+        description="... facing away by more than this cosine (a viewpoint estimated from bare points is a few degrees off)",
+    )
+    thin_retry_share: float = Field(
+        default=0.9, ge=0, le=1,
+        description="A cluster whose best batched ICP pose explains this share of it, but none of whose refined poses "
+        "verifies, has that pose refined again leaving thin walls' back faces out (always doing so lost T-LESS "
+        "parts, whose shells are 20-57 % thin walls: a start turned wrongly loses its true front)",
+    )
     cluster_refine_iterations: int = Field(default=20, ge=1, description="Iterations per stage")
     cluster_refine_max_shift: float = Field(
         default=0.15, gt=0,

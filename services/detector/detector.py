@@ -748,11 +748,19 @@ class Detector:
                 good &= share >= share.max() - c.cluster_share_gap
             poses = poses[good]
             best: Found | None = None
-            for pose in _distinct(poses, c.cluster_refine, template.diameter_m * 0.05):
+            tries = _distinct(poses, c.cluster_refine, template.diameter_m * 0.05)
+            for pose in tries:
                 instance = self._verify(scene, template, self._refine_on_segment(scene, template, pose, segment))
                 if instance is not None and instance.cluster in segment.labels and (
                     best is None or self._choice(instance) > self._choice(best)
                 ):
+                    best = instance
+            if best is None and tries and scene.viewpoint is not None and share.max() >= c.thin_retry_share:
+                # The template explains the segment, yet no fit of it held: the best is fitted
+                # again without thin walls' back faces, onto which a seen front can settle.
+                refined = self._refine_on_segment(scene, template, tries[0], segment, thin_backs=False)
+                instance = self._verify(scene, template, refined)
+                if instance is not None and instance.cluster in segment.labels:
                     best = instance
             if best is not None:
                 found.append(best)
@@ -768,7 +776,8 @@ class Detector:
         found) are fitted onto the scene, verified, and fitted at last on the scene points they
         explain; each also turned about the support's normal by the multiples of 1/``packed_turns``
         of a turn (the grid ranks a part turned half round about as high: it fills much the same
-        cells), the best of those staying."""
+        cells), the best of those staying. The ``known`` instances on the cluster are fitted so
+        too, as they are."""
         c = self.config
         if scene.plane is None or template.rests is None or not len(template.rests) or c.packed_refine == 0:
             return []
@@ -817,9 +826,18 @@ class Detector:
                     rounds=c.packed_climb_rounds, towards=towards, sample=c.packed_climb_sample,
                 )  # fmt: skip
                 poses = away(top[np.argsort(-gained, kind="stable")])
-            for start in _distinct(poses, c.packed_refine, apart, turn_deg=c.packed_distinct_deg):
+            # The other generators' instances on this cluster start here too: their ICP (on
+            # the crop, or a cluster sample) may have been pulled off by the neighbours' points.
+            inside = np.zeros(len(scene.points), dtype=bool)
+            inside[segment.members] = True
+            ours = [f.scene_from_model for f in known if len(f.support) and inside[f.support].mean() > 0.5]
+            starts = [[pose] for pose in ours] + [
+                _turned_about(start, up, centre, c.packed_turns)
+                for start in _distinct(poses, c.packed_refine, apart, turn_deg=c.packed_distinct_deg)
+            ]
+            for tries in starts:
                 best: Found | None = None
-                for turned in _turned_about(start, up, centre, c.packed_turns):
+                for turned in tries:
                     instance = self._verify(scene, template, self._refine_onto_scene(scene, template, turned))
                     if instance is None or instance.seen < c.packed_min_seen:
                         continue
@@ -1158,32 +1176,67 @@ class Detector:
         """Point-to-plane ICP (Open3D's) of the template's points onto the scene's working points
         near it, pairing ever closer (``packed_refine_thresholds_m``): model -> scene, since
         the scene around a part that touches others holds theirs too, and a close start only
-        needs the model's own surface to find its own."""
+        needs the model's own surface to find its own. In a single view, thin walls' back
+        faces are left out (:meth:`_pairable`)."""
         import open3d as o3d
 
         c = self.config
         near = scene.tree.query_ball_point(pose[:3, 3], 0.5 * template.diameter_m + c.crop_margin_m)
         if len(near) < 20:
             return pose
-        source = _once(template.cache, "o3d_facing", lambda: o3d.geometry.PointCloud(
-            o3d.utility.Vector3dVector(self._facing_points(template)[0])
-        ))  # fmt: skip
+        points = self._facing_points(template)[0]
         target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.points[near]))
         target.normals = o3d.utility.Vector3dVector(scene.normals[near])
         estimation = o3d.pipelines.registration.TransformationEstimationPointToPlane()
         criteria = o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=c.cluster_refine_iterations)
         with open3d_threads(c.open3d_threads):
             for threshold in c.packed_refine_thresholds_m:
+                pairable = self._pairable(scene, template, pose, facing=True)
+                source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[pairable]))
                 pose = o3d.pipelines.registration.registration_icp(
                     source, target, threshold, pose, estimation, criteria
                 ).transformation
         return np.asarray(pose)
 
+    def _pairable(self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray, *, facing: bool) -> np.ndarray:
+        """Which model points (posed by ``pose``; ``facing``: of :meth:`_facing_points`, else
+        all) a single view's points may pair with in ICP: all but the back faces of thin walls
+        (:meth:`_thin`) that face away from the sensor. Such a face lies a wall's thickness
+        behind the seen front one, and pairing with it pulls the fit that far off; a thicker
+        part's back lies beyond the pairing distances."""
+        points, normals = self._facing_points(template) if facing else (template.points, template.normals)
+        if scene.viewpoint is None:
+            return np.ones(len(points), dtype=bool)
+        towards = scene.viewpoint - transform_points(pose, points)
+        towards /= np.linalg.norm(towards, axis=1, keepdims=True)
+        away = np.einsum("ij,ij->i", normals @ pose[:3, :3].T, towards) < -self.config.sensor_side_slack
+        keep = ~(away & self._thin(template, facing=facing))
+        return keep if keep.sum() >= 20 else np.ones(len(points), dtype=bool)
+
+    def _thin(self, template: PreparedTemplate, *, facing: bool) -> np.ndarray:
+        """Which model points (as in :meth:`_pairable`) lie on a wall thinner than
+        ``thin_wall_m``: a face turned the other way lies that near behind them (found once)."""
+        c = self.config
+
+        def make() -> np.ndarray:
+            points, normals = self._facing_points(template) if facing else (template.points, template.normals)
+            thin = np.zeros(len(points), dtype=bool)
+            for depth in np.arange(c.voxel_m / 2, c.thin_wall_m + 1e-9, c.voxel_m / 2):
+                distance, index = template.tree.query(points - depth * normals, distance_upper_bound=c.voxel_m)
+                near = np.flatnonzero(np.isfinite(distance))
+                opposite = np.einsum("ij,ij->i", template.normals[index[near]], normals[near]) < -0.5
+                thin[near[opposite]] = True
+            return thin
+
+        return _once(template.cache, ("thin", facing), make)
+
     def _refine_on_segment(
-        self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray, segment: Segment
+        self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray, segment: Segment,
+        *, thin_backs: bool = True,
     ) -> np.ndarray:
         """Point-to-plane ICP (Open3D's) of the segment's refinement-resolution points onto the
-        template (scene -> model: every segment point lies on the model, not the reverse)."""
+        template (scene -> model: every segment point lies on the model, not the reverse);
+        ``thin_backs=False`` leaves out thin walls' back faces (:meth:`_pairable`)."""
         import open3d as o3d
 
         c = self.config
@@ -1208,12 +1261,11 @@ class Detector:
             members, c.cluster_refine_early_points, replace=False
         )  # fmt: skip
 
-        def o3d_target() -> Any:
-            target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(template.points))
-            target.normals = o3d.utility.Vector3dVector(template.normals)
+        def o3d_target(side: np.ndarray | slice = slice(None)) -> Any:
+            target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(template.points[side]))
+            target.normals = o3d.utility.Vector3dVector(template.normals[side])
             return target
 
-        target = _once(scene.cache, ("o3d_template", template.name, id(template)), o3d_target)
         early = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.raw.points[few]))
         last = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.raw.points[members]))
         reg = o3d.pipelines.registration
@@ -1222,6 +1274,10 @@ class Detector:
         with open3d_threads(c.open3d_threads):
             for i, distance in enumerate(stages):
                 source = last if i == len(stages) - 1 else early
+                if thin_backs:
+                    target = _once(scene.cache, ("o3d_template", template.name, id(template)), o3d_target)
+                else:
+                    target = o3d_target(self._pairable(scene, template, np.linalg.inv(model_from_scene), facing=False))
                 result = reg.registration_icp(
                     source, target, distance, model_from_scene, reg.TransformationEstimationPointToPlane(),
                     reg.ICPConvergenceCriteria(max_iteration=c.cluster_refine_iterations),

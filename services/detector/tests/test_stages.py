@@ -440,3 +440,40 @@ def test_noise_exponent_follows_how_the_support_noise_grows_with_range() -> None
     assert abs(noise_exponent(points, quadratic, viewpoint) - 2.0) < 0.2
     assert noise_exponent(points, constant, viewpoint) < 0.2
     assert noise_exponent(points[:100], quadratic[:100], viewpoint) == 0.0  # too few to tell
+
+
+def test_a_thin_plates_fit_pairs_its_seen_side_with_the_models_side_facing_the_sensor(box_world, ray_cast) -> None:
+    """An L-bracket of 8 mm plates on a table, one noisy view. Started 8 mm off towards the
+    sensor and turned 8 degrees (where the batched ICP can leave it), a fit that pairs the seen
+    faces with the model's nearest points takes the back faces, a plate behind, and settles
+    there (8 mm off). Left without the thin walls' back faces that face away from the sensor,
+    both refinements (the cluster onto the model, as the cluster generator retries it, and the
+    model onto the scene's working points, as the packed generator fits) end within 0.3 and
+    2.2 mm of the true pose."""
+    import open3d as o3d
+
+    from telepick.detector.detector import Detector
+
+    plates = [o3d.geometry.TriangleMesh.create_box(0.06, 0.04, 0.008), o3d.geometry.TriangleMesh.create_box(0.008, 0.04, 0.045)]
+    bracket = plates[0] + plates[1].translate([0.0, 0.0, 0.008])
+    truth = _pose((0.0, 0.0, 35.0), (0.01, -0.02, 0.0))
+    eye = 0.7 * np.array([np.cos(2.0) * np.cos(0.8), np.sin(2.0) * np.cos(0.8), np.sin(0.8)])
+    rng = np.random.default_rng(3)
+    seen = o3d.geometry.TriangleMesh(bracket).transform(truth)
+    points, _ = ray_cast(box_world([((0.6, 0.6, 0.02), (0.0, 0.0, -0.01))], seen), eye, fov_deg=55.0,
+                         noise=lambda t: rng.normal(0, 0.0005, t.shape))  # fmt: skip
+    model, outward, _ = sample_surface(np.asarray(bracket.vertices), np.asarray(bracket.triangles), count=20000)
+    detector = Detector()
+    scene = detector.prepare_scene(points, viewpoint=eye)
+    template = detector.prepare_template("bracket", model, normals=outward)
+    segment = max(detector._segments(scene), key=lambda s: len(s.members))
+    towards = (eye - truth[:3, 3]) / np.linalg.norm(eye - truth[:3, 3])
+    start = _pose((0.0, 0.0, 43.0), tuple(truth[:3, 3] + 0.008 * towards))
+
+    def off(pose: np.ndarray) -> float:  # the largest distance of a model point from where it truly is
+        return float(np.linalg.norm(model @ (pose[:3, :3] - truth[:3, :3]).T + pose[:3, 3] - truth[:3, 3], axis=1).max())
+
+    assert off(start) > 0.015
+    assert off(detector._refine_on_segment(scene, template, start, segment)) > 0.006  # settled on the back faces
+    assert off(detector._refine_on_segment(scene, template, start, segment, thin_backs=False)) < 0.001
+    assert off(detector._refine_onto_scene(scene, template, start)) < 0.003

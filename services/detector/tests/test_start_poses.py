@@ -241,9 +241,9 @@ def test_a_cluster_explained_only_in_part_has_its_pieces_tried(box_surface, box_
         tried[with_cube] = calls
         monkeypatch.setattr(detector, "_segments", lambda _scene, segments=segments: segments)
 
-        def spy(self, scene, template, pose, segment, calls=calls):  # noqa: ANN001, ANN202
+        def spy(self, scene, template, pose, segment, calls=calls, **options):  # noqa: ANN001, ANN003, ANN202
             calls.append(segment.labels)
-            return refine(self, scene, template, pose, segment)
+            return refine(self, scene, template, pose, segment, **options)
 
         monkeypatch.setattr(Detector, "_refine_on_segment", spy)
         found = detector._cluster_instances(scene, template)
