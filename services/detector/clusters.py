@@ -286,6 +286,7 @@ def batched_icp(
     coarse: NearestGrid | None = None,
     coarse_from_m: float = 0.0,
     share_kept: int = 0,
+    origins: list[np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Trimmed point-to-point ICP of the cluster onto the model from every pose at once.
 
@@ -305,9 +306,12 @@ def batched_icp(
     With ``coarse`` (a :class:`NearestGrid` of ``model``), iterations pairing within
     ``coarse_from_m`` or more look the model points up there: those run every hypothesis, and
     their pairing is wide enough for its approximation; the later, tight ones use ``tree``.
+
+    ``origins``, when given, receives the index in ``poses`` of each returned pose's start.
     """
     poses = poses.copy()
     share = np.zeros(len(poses))
+    origin = np.arange(len(poses))
     score: np.ndarray | None = None
     last = len(thresholds) - 1
     for i, (threshold, count) in enumerate(zip(thresholds, keep, strict=True)):
@@ -336,7 +340,9 @@ def batched_icp(
             if missing:
                 order = np.r_[order[:1], missing, order[1 : count - len(missing)]]
             score = score[order]
-        poses, share = poses[order], share[order]
+        poses, share, origin = poses[order], share[order], origin[order]
+    if origins is not None:
+        origins.append(origin)
     return poses, share
 
 

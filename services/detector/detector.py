@@ -728,24 +728,33 @@ class Detector:
                 normals=facing_normals if c.cluster_facing_cell_m > 0 else None, viewpoint=scene.viewpoint,
                 facing_cell_m=c.cluster_facing_cell_m, facing=facing,
             )  # fmt: skip
+            swept = len(poses)
             more = [pose for label in sorted(segment.labels) for pose in (starts or {}).get(label, [])]
             if more:
                 poses = np.concatenate([poses, np.stack(more)])
             view = None
             if c.cluster_view_ranking and scene.viewpoint is not None:
                 view = functools.partial(self._view_support, scene, template)
+            origins: list[np.ndarray] = []
             poses, share = batched_icp(
                 poses, cluster, template.tree, template.points,
                 thresholds=c.cluster_icp_thresholds_m, keep=c.cluster_icp_keep,
                 view=view, view_from=c.cluster_view_iteration, view_gap=c.cluster_share_gap,
                 coarse=self._grid(template), coarse_from_m=c.cluster_grid_from_m, share_kept=c.cluster_share_kept,
+                origins=origins,
             )  # fmt: skip
             # The cluster lies on the model: a template that cannot explain most of it is not it
             # (a union of clusters or a piece of one: nearly all, it must be one object whole),
             # and only poses about as good as the best are worth refining.
             good = share >= (c.cluster_min_share if len(segment.labels) == 1 else c.segment_min_share)
             if good.any():
-                good &= share >= share.max() - c.cluster_share_gap
+                near_best = share >= share.max() - c.cluster_share_gap
+                # The sweep's best stays as well: a Hough start settled wrongly can explain more
+                # of the cluster than a sweep pose still converging (a large part, 15 degrees off).
+                from_sweep = np.flatnonzero(good & (origins[0] < swept))
+                if len(from_sweep):
+                    near_best[from_sweep[0]] = True
+                good &= near_best
             poses = poses[good]
             best: Found | None = None
             tries = _distinct(poses, c.cluster_refine, template.diameter_m * 0.05)

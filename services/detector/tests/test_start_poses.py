@@ -252,3 +252,45 @@ def test_a_cluster_explained_only_in_part_has_its_pieces_tried(box_surface, box_
         assert (whole_coverage < detector.config.alternative_min_coverage) == with_cube, whole_coverage
     assert any(-1 in labels for labels in tried[True])  # the pieces tried
     assert tried[False] and not any(-1 in labels for labels in tried[False])  # the whole only
+
+
+def test_the_sweeps_best_pose_is_refined_even_when_a_start_explains_more_of_the_cluster(
+    box_surface, box_world, ray_cast, monkeypatch
+) -> None:
+    """The cluster generator refines the poses whose batched ICP explains about as much of the
+    cluster as the best. A Hough start that settled wrongly can explain more than a sweep pose
+    still converging (a large part, 15 degrees off), so the sweep's best is refined as well.
+    Here the sweep is one pose laid on its side (it explains part of the cluster) and the start
+    is the true pose (all of it): both are refined."""
+    from telepick.detector import detector as module
+
+    size = np.array([0.08, 0.05, 0.03])
+    rng = np.random.default_rng(0)
+    world = box_world([((0.5, 0.5, 0.02), (0.0, 0.0, -0.01)), (size, (0.0, 0.0, size[2] / 2))])
+    points, normals = ray_cast(world, np.array([0.3, -0.2, 0.45]), noise=lambda t: rng.normal(0, 0.0005, t.shape))
+    detector = Detector()
+    scene = detector.prepare_scene(points, normals=normals)
+    surface, outward = box_surface(size, 0.002)
+    template = detector.prepare_template("box", surface, normals=outward)
+    truth = np.eye(4)
+    truth[2, 3] = size[2] / 2
+    on_side = truth.copy()
+    on_side[:3, :3] = [[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]  # a quarter turn about x
+    monkeypatch.setattr(module, "initial_poses", lambda *args, **kwargs: on_side[None].copy())
+    refined: list[np.ndarray] = []
+    refine = Detector._refine_on_segment
+
+    def spy(self, scene, template, pose, segment, **options):  # noqa: ANN001, ANN003, ANN202
+        refined.append(pose)
+        return refine(self, scene, template, pose, segment, **options)
+
+    monkeypatch.setattr(Detector, "_refine_on_segment", spy)
+    [label] = np.unique(scene.labels[scene.labels >= 0])
+    found = detector._cluster_instances(scene, template, {int(label): [truth]})
+
+    def turned_deg(pose: np.ndarray) -> float:
+        return float(np.degrees(np.arccos(np.clip((np.trace(pose[:3, :3].T @ truth[:3, :3]) - 1) / 2, -1, 1))))
+
+    assert any(turned_deg(pose) < 5 for pose in refined)  # the start
+    assert any(turned_deg(pose) > 45 for pose in refined)  # and the sweep's best
+    assert found and min(turned_deg(f.scene_from_model) for f in found) < 5
