@@ -317,7 +317,8 @@ class DetectionConfig(_Section):
     cluster_refine_iterations: int = Field(default=20, ge=1, description="Iterations per stage")
     cluster_refine_max_shift: float = Field(
         default=0.15, gt=0,
-        description="A refinement moving the part's centre farther (x its diameter) slid along a face: the crop's LM-ICP refines it instead",
+        description="A refinement moving the part's centre farther (x its diameter) slid along a face: the crop's LM-ICP refines it instead "
+        "(a packed pose's fit onto the scene keeps its start)",
     )
     # Packed hypotheses (a third generator: the template resting on the support where parts touch).
     packed_hypotheses: bool = Field(

@@ -1198,6 +1198,7 @@ class Detector:
         target.normals = o3d.utility.Vector3dVector(scene.normals[near])
         estimation = o3d.pipelines.registration.TransformationEstimationPointToPlane()
         criteria = o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=c.cluster_refine_iterations)
+        start = pose
         with open3d_threads(c.open3d_threads):
             for threshold in c.packed_refine_thresholds_m:
                 pairable = self._pairable(scene, template, pose, facing=True)
@@ -1205,7 +1206,13 @@ class Detector:
                 pose = o3d.pipelines.registration.registration_icp(
                     source, target, threshold, pose, estimation, criteria
                 ).transformation
-        return np.asarray(pose)
+        pose = np.asarray(pose)
+        # The scene's normals on a part under 2 cm thick (12 mm neighbourhoods) are no planes
+        # to slide on: a fit that carries the part's centre farther than a refinement would
+        # has left it (an arrow's shaft flew off by several diameters); the start is kept.
+        if _centre_shift(start, pose, template) > c.cluster_refine_max_shift * template.diameter_m:
+            return start
+        return pose
 
     def _pairable(self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray, *, facing: bool) -> np.ndarray:
         """Which model points (posed by ``pose``; ``facing``: of :meth:`_facing_points`, else
@@ -1296,8 +1303,7 @@ class Detector:
         # Point-to-plane pairs on a flat part leave it free to slide along its face (a tilted
         # plate slid 4 cm): a refinement that carries the part's centre that far is not one,
         # and the crop's LM-ICP (damped steps, coarse to fine: it held that plate) refines it.
-        shift = np.linalg.norm((refined[:3, :3] - pose[:3, :3]) @ template.reference + refined[:3, 3] - pose[:3, 3])
-        if shift > c.cluster_refine_max_shift * template.diameter_m:
+        if _centre_shift(pose, refined, template) > c.cluster_refine_max_shift * template.diameter_m:
             return self._refine(scene, template, pose)
         return refined
 
@@ -1409,6 +1415,11 @@ def near_symmetries(points: np.ndarray, tree: cKDTree, factor: float, count: int
         out[i, :3, :3] = rotation
         out[i, :3, 3] = centre - rotation @ centre
     return out[np.argsort(spread, kind="stable")][:count]
+
+
+def _centre_shift(before: np.ndarray, after: np.ndarray, template: PreparedTemplate) -> float:
+    """How far a change of pose carries the template's reference point (its centre)."""
+    return float(np.linalg.norm((after[:3, :3] - before[:3, :3]) @ template.reference + after[:3, 3] - before[:3, 3]))
 
 
 def _turned_about(pose: np.ndarray, up: np.ndarray, centre: np.ndarray, turns: int) -> list[np.ndarray]:

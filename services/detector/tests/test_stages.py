@@ -477,3 +477,29 @@ def test_a_thin_plates_fit_pairs_its_seen_side_with_the_models_side_facing_the_s
     assert off(detector._refine_on_segment(scene, template, start, segment)) > 0.006  # settled on the back faces
     assert off(detector._refine_on_segment(scene, template, start, segment, thin_backs=False)) < 0.001
     assert off(detector._refine_onto_scene(scene, template, start)) < 0.003
+
+
+def test_a_fit_onto_the_scene_that_flies_off_a_slender_part_keeps_its_start(box_world, ray_cast) -> None:
+    """An arrow standing on a table (a 12 mm shaft under a cone), one noisy view. The scene's
+    normals on it come from neighbourhoods as wide as the shaft, no planes to slide on: the
+    packed generator's fit onto the scene, started on the true pose, carried it off by several
+    of its diameters. A fit that moves the part's centre farther than a refinement would
+    (``cluster_refine_max_shift``) keeps its start, here the truth."""
+    import open3d as o3d
+
+    from telepick.detector.detector import Detector
+
+    arrow = o3d.geometry.TriangleMesh.create_arrow(0.006, 0.012, 0.05, 0.02, resolution=32)
+    truth = _pose((0.0, 0.0, 0.0), (0.04, -0.03, 0.0))
+    eye = 0.7 * np.array([np.cos(1.0) * np.cos(0.8), np.sin(1.0) * np.cos(0.8), np.sin(0.8)])
+    rng = np.random.default_rng(5)
+    seen = o3d.geometry.TriangleMesh(arrow).transform(truth)
+    points, _ = ray_cast(box_world([((0.6, 0.6, 0.02), (0.0, 0.0, -0.01))], seen), eye, fov_deg=55.0,
+                         noise=lambda t: rng.normal(0, 0.0005, t.shape))  # fmt: skip
+    model, outward, _ = sample_surface(np.asarray(arrow.vertices), np.asarray(arrow.triangles), count=20000)
+    detector = Detector()
+    scene = detector.prepare_scene(points, viewpoint=eye)
+    template = detector.prepare_template("arrow", model, normals=outward)
+    fitted = detector._refine_onto_scene(scene, template, truth)
+    assert np.linalg.norm(fitted[:3, 3] - truth[:3, 3]) < 0.003
+    assert detector.verify_pose(scene, template, fitted) is not None
