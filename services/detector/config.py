@@ -87,6 +87,11 @@ class DetectionConfig(_Section):
         "its rim, hang below it within 2 mm of it in a view, and up to 6 mm in a fused scan seen from all round "
         "(its noisy top reaches past the edge; parts under a floating face: 6-40 mm in)",
     )
+    support_retries: int = Field(
+        default=1, ge=0,
+        description="A first plane that is no support (a floor seen past a small table, seen in part, holds most "
+        "points) is passed over for the next largest plane among the rest this many times",
+    )
     plane_sample: int = Field(default=8000, ge=0, description="Plane candidates scored on this many points (0: all)")
     max_planes: int = Field(default=3, ge=1, description="Support planes removed (later ones parallel to the first)")
     later_plane_fraction: float = Field(default=0.02, ge=0, le=1, description="Of the scene, for planes after the first")

@@ -361,12 +361,17 @@ class Detector:
             # The table (or floor) holds no object and most of the points: leave it out.
             # Then parallel layers (a fused scan's drift, a mat) that spread over a good part of it.
             total = len(cloud)
-            for _ in range(c.max_planes):
-                found = fit_plane_ransac(cloud.points, distance_m=c.plane_distance_m, sample=c.plane_sample)
+            pool = np.ones(len(cloud), dtype=bool)  # where the first plane is looked for
+            retries = c.support_retries
+            for _ in range(c.max_planes + c.support_retries):
+                found = None
+                if pool.sum() >= 3:
+                    found = fit_plane_ransac(cloud.points[pool], distance_m=c.plane_distance_m, sample=c.plane_sample)
                 if found is None or len(cloud) < 3:
                     break
-                plane, inliers = found
-                share = inliers.sum() / total
+                plane, inliers = found[0], np.zeros(len(cloud), dtype=bool)
+                inliers[np.flatnonzero(pool)[found[1]]] = True
+                share = inliers.sum() / (pool.sum() if first is None else total)
                 if first is None and share < c.min_plane_fraction:
                     break
                 if first is not None and (
@@ -394,7 +399,13 @@ class Detector:
                         or under.sum() > c.support_max_below * over.sum()
                         or _fill(cloud.points[inliers], plane, c.support_fill_cell_m) < c.support_fill
                     ):
-                        break  # no table: a part's face (or faces lined up across parts), parts all round
+                        # No table: a part's face (or faces lined up across parts), parts all
+                        # round; or a floor seen past a small table, which the next plane is.
+                        if retries == 0:
+                            break
+                        retries -= 1
+                        pool &= ~inliers
+                        continue
                     plane, signed = np.r_[plane[:3], plane[3] - depth], signed - depth  # the layer the parts stand on
                     inliers = np.abs(signed) < c.plane_distance_m
                     first = plane
@@ -416,6 +427,7 @@ class Detector:
                     keep_raw = np.abs(raw.points @ plane[:3] + plane[3]) > c.plane_distance_m
                     keep_raw |= flat(raw.points)
                 cloud, raw = cloud.select(keep), raw.select(keep_raw)
+                pool = np.ones(len(cloud), dtype=bool)
         if c.visibility and seen_from is None and normals is None:
             seen_from = self._bare_viewpoint(everything, first)
         if seen_from is not None and first is not None:  # on the sensor's own points: voxels average noise away

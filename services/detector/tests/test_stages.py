@@ -321,6 +321,30 @@ def test_a_floor_seen_past_the_tables_edge_is_not_what_stands_on_it(box_world, r
     assert np.mean(scene.points[:, 2] > 0.0) > 0.99  # and next to nothing of the table or the floor
 
 
+def test_a_floor_seen_past_a_small_table_is_passed_over_for_the_table(box_world, ray_cast) -> None:
+    """A view (from 70 cm) of a 34 x 34 x 2 cm table with three boxes on it, and of a floor 70
+    cm under it: the floor holds most of the points and is found first, but is no support (what
+    stands over it lies mostly past its seen outline). The next plane, the table, is: it is the
+    support, and the boxes stay, the floor and the table gone."""
+    from telepick.detector.config import DetectionConfig
+    from telepick.detector.detector import Detector
+
+    boxes = [((0.34, 0.34, 0.02), (0.0, 0.0, -0.01)), ((1.6, 1.6, 0.02), (0.0, 0.0, -0.71))]
+    boxes += [((0.05, 0.04, 0.03), (x, y, 0.015)) for x, y in ((-0.06, 0.0), (0.05, 0.04), (0.02, -0.07))]
+    rng = np.random.default_rng(7)
+    eye = 0.7 * np.array([np.cos(0.7) * np.cos(0.3), np.cos(0.7) * np.sin(0.3), np.sin(0.7)])
+    points, _ = ray_cast(box_world(boxes), eye, fov_deg=55.0, noise=lambda t: rng.normal(0, 0.0005, t.shape))
+    assert np.count_nonzero(points[:, 2] < -0.3) > 0.5 * len(points)  # mostly floor
+    checked = DetectionConfig(visibility=False, cluster_hypotheses=False)
+    scene = Detector(checked).prepare_scene(points)
+    assert scene.plane is not None and scene.plane[2] > 0.99 and abs(scene.plane[3]) < 0.002
+    standing = points[(points[:, 2] > 2 * checked.plane_distance_m)]
+    assert np.mean(cKDTree(scene.points).query(standing)[0] < 0.005) > 0.95  # the boxes all kept
+    assert np.all(scene.points[:, 2] > 0.0)  # and nothing of the table or the floor
+    unretried = Detector(checked.model_copy(update={"support_retries": 0})).prepare_scene(points)
+    assert unretried.plane is None  # the floor alone: no support, nothing left out
+
+
 def test_a_fused_scan_of_a_table_seen_from_all_round_is_still_the_support(box_world, ray_cast) -> None:
     """A 60 x 50 x 2 cm table slab with three boxes on it, seen from four sides and merged: every
     side of the slab is seen, and the noisy top reaches past its edge, so the sides' points lie a
