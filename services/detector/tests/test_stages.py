@@ -466,6 +466,22 @@ def test_noise_exponent_follows_how_the_support_noise_grows_with_range() -> None
     assert noise_exponent(points[:100], quadratic[:100], viewpoint) == 0.0  # too few to tell
 
 
+def _seen_on_a_table(detector, mesh, pose: np.ndarray, azimuth: float, seed: int, box_world, ray_cast):  # noqa: ANN001, ANN202
+    """A part (an Open3D mesh) posed on a 60 cm table, seen from 70 cm at ``azimuth`` and 46
+    degrees up with 0.5 mm of noise along the rays: (eye, prepared scene, prepared template,
+    the template's points)."""
+    import open3d as o3d
+
+    eye = 0.7 * np.array([np.cos(azimuth) * np.cos(0.8), np.sin(azimuth) * np.cos(0.8), np.sin(0.8)])
+    rng = np.random.default_rng(seed)
+    seen = o3d.geometry.TriangleMesh(mesh).transform(pose)
+    points, _ = ray_cast(box_world([((0.6, 0.6, 0.02), (0.0, 0.0, -0.01))], seen), eye, fov_deg=55.0,
+                         noise=lambda t: rng.normal(0, 0.0005, t.shape))  # fmt: skip
+    model, outward, _ = sample_surface(np.asarray(mesh.vertices), np.asarray(mesh.triangles), count=20000)
+    scene = detector.prepare_scene(points, viewpoint=eye)
+    return eye, scene, detector.prepare_template("part", model, normals=outward), model
+
+
 def test_a_thin_plates_fit_pairs_its_seen_side_with_the_models_side_facing_the_sensor(box_world, ray_cast) -> None:
     """An L-bracket of 8 mm plates on a table, one noisy view. Started 8 mm off towards the
     sensor and turned 8 degrees (where the batched ICP can leave it), a fit that pairs the seen
@@ -479,17 +495,11 @@ def test_a_thin_plates_fit_pairs_its_seen_side_with_the_models_side_facing_the_s
     from telepick.detector.detector import Detector
 
     plates = [o3d.geometry.TriangleMesh.create_box(0.06, 0.04, 0.008), o3d.geometry.TriangleMesh.create_box(0.008, 0.04, 0.045)]
-    bracket = plates[0] + plates[1].translate([0.0, 0.0, 0.008])
     truth = _pose((0.0, 0.0, 35.0), (0.01, -0.02, 0.0))
-    eye = 0.7 * np.array([np.cos(2.0) * np.cos(0.8), np.sin(2.0) * np.cos(0.8), np.sin(0.8)])
-    rng = np.random.default_rng(3)
-    seen = o3d.geometry.TriangleMesh(bracket).transform(truth)
-    points, _ = ray_cast(box_world([((0.6, 0.6, 0.02), (0.0, 0.0, -0.01))], seen), eye, fov_deg=55.0,
-                         noise=lambda t: rng.normal(0, 0.0005, t.shape))  # fmt: skip
-    model, outward, _ = sample_surface(np.asarray(bracket.vertices), np.asarray(bracket.triangles), count=20000)
     detector = Detector()
-    scene = detector.prepare_scene(points, viewpoint=eye)
-    template = detector.prepare_template("bracket", model, normals=outward)
+    eye, scene, template, model = _seen_on_a_table(
+        detector, plates[0] + plates[1].translate([0.0, 0.0, 0.008]), truth, 2.0, 3, box_world, ray_cast
+    )
     segment = max(detector._segments(scene), key=lambda s: len(s.members))
     towards = (eye - truth[:3, 3]) / np.linalg.norm(eye - truth[:3, 3])
     start = _pose((0.0, 0.0, 43.0), tuple(truth[:3, 3] + 0.008 * towards))
@@ -515,15 +525,8 @@ def test_a_fit_onto_the_scene_that_flies_off_a_slender_part_keeps_its_start(box_
 
     arrow = o3d.geometry.TriangleMesh.create_arrow(0.006, 0.012, 0.05, 0.02, resolution=32)
     truth = _pose((0.0, 0.0, 0.0), (0.04, -0.03, 0.0))
-    eye = 0.7 * np.array([np.cos(1.0) * np.cos(0.8), np.sin(1.0) * np.cos(0.8), np.sin(0.8)])
-    rng = np.random.default_rng(5)
-    seen = o3d.geometry.TriangleMesh(arrow).transform(truth)
-    points, _ = ray_cast(box_world([((0.6, 0.6, 0.02), (0.0, 0.0, -0.01))], seen), eye, fov_deg=55.0,
-                         noise=lambda t: rng.normal(0, 0.0005, t.shape))  # fmt: skip
-    model, outward, _ = sample_surface(np.asarray(arrow.vertices), np.asarray(arrow.triangles), count=20000)
     detector = Detector()
-    scene = detector.prepare_scene(points, viewpoint=eye)
-    template = detector.prepare_template("arrow", model, normals=outward)
+    _, scene, template, _ = _seen_on_a_table(detector, arrow, truth, 1.0, 5, box_world, ray_cast)
     fitted = detector._refine_onto_scene(scene, template, truth)
     assert np.linalg.norm(fitted[:3, 3] - truth[:3, 3]) < 0.003
     assert detector.verify_pose(scene, template, fitted) is not None
