@@ -1232,7 +1232,7 @@ class Detector:
         (:meth:`_thin`) that face away from the sensor. Such a face lies a wall's thickness
         behind the seen front one, and pairing with it pulls the fit that far off; a thicker
         part's back lies beyond the pairing distances."""
-        points, normals = self._facing_points(template) if facing else (template.points, template.normals)
+        points, normals = self._pairing_points(template, facing=facing)
         if scene.viewpoint is None:
             return np.ones(len(points), dtype=bool)
         towards = scene.viewpoint - transform_points(pose, points)
@@ -1241,13 +1241,17 @@ class Detector:
         keep = ~(away & self._thin(template, facing=facing))
         return keep if keep.sum() >= 20 else np.ones(len(points), dtype=bool)
 
+    def _pairing_points(self, template: PreparedTemplate, *, facing: bool) -> tuple[np.ndarray, np.ndarray]:
+        """The model points and normals an ICP pairs with: of :meth:`_facing_points`, or all."""
+        return self._facing_points(template) if facing else (template.points, template.normals)
+
     def _thin(self, template: PreparedTemplate, *, facing: bool) -> np.ndarray:
         """Which model points (as in :meth:`_pairable`) lie on a wall thinner than
         ``thin_wall_m``: a face turned the other way lies that near behind them (found once)."""
         c = self.config
 
         def make() -> np.ndarray:
-            points, normals = self._facing_points(template) if facing else (template.points, template.normals)
+            points, normals = self._pairing_points(template, facing=facing)
             thin = np.zeros(len(points), dtype=bool)
             for depth in np.arange(c.voxel_m / 2, c.thin_wall_m + 1e-9, c.voxel_m / 2):
                 distance, index = template.tree.query(points - depth * normals, distance_upper_bound=c.voxel_m)
@@ -1299,12 +1303,11 @@ class Detector:
         reg = o3d.pipelines.registration
         model_from_scene = np.linalg.inv(pose)
         stages = c.cluster_refine_distances_m
+        target = _once(scene.cache, ("o3d_template", template.name, id(template)), o3d_target) if thin_backs else None
         with open3d_threads(c.open3d_threads):
             for i, distance in enumerate(stages):
                 source = last if i == len(stages) - 1 else early
-                if thin_backs:
-                    target = _once(scene.cache, ("o3d_template", template.name, id(template)), o3d_target)
-                else:
+                if not thin_backs:  # the side facing away moves with the pose
                     target = o3d_target(self._pairable(scene, template, np.linalg.inv(model_from_scene), facing=False))
                 result = reg.registration_icp(
                     source, target, distance, model_from_scene, reg.TransformationEstimationPointToPlane(),

@@ -15,6 +15,7 @@ from telepick.detector.clusters import (
     resting_poses,
 )
 from telepick.detector.detector import Detector, Found
+from telepick.transforms import rotation_angle_deg
 
 
 def _centre_errors(poses: np.ndarray, truth_centre: np.ndarray, size: np.ndarray) -> np.ndarray:
@@ -289,7 +290,7 @@ def test_the_sweeps_best_pose_is_refined_even_when_a_start_explains_more_of_the_
     found = detector._cluster_instances(scene, template, {int(label): [truth]})
 
     def turned_deg(pose: np.ndarray) -> float:
-        return float(np.degrees(np.arccos(np.clip((np.trace(pose[:3, :3].T @ truth[:3, :3]) - 1) / 2, -1, 1))))
+        return rotation_angle_deg(pose[:3, :3].T @ truth[:3, :3])
 
     assert any(turned_deg(pose) < 5 for pose in refined)  # the start
     assert any(turned_deg(pose) > 45 for pose in refined)  # and the sweep's best
