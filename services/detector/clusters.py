@@ -292,8 +292,8 @@ def batched_icp(
 
     Iteration ``i`` pairs each cluster point with its nearest model point within
     ``thresholds[i]`` and keeps the ``keep[i]`` best hypotheses (by the share of cluster
-    points paired) for the next. Returns (poses, share of cluster points within the last
-    threshold), best first.
+    points paired; all that tie at the best share, up to twice that many) for the next.
+    Returns (poses, share of cluster points within the last threshold), best first.
 
     ``view`` (poses -> score, higher better), scored once at iteration ``view_from`` and
     again on the survivors, breaks the ties from then on: hypotheses within ``view_gap`` of the
@@ -321,6 +321,9 @@ def batched_icp(
         d, idx = d.reshape(len(poses), -1), idx.reshape(len(poses), -1)
         w = np.isfinite(d).astype(float)
         share = w.mean(axis=1)
+        # At the wide early thresholds most starts pair every point, and a cut through those
+        # ties would keep the first starts, not the closest: they all go on, up to twice the count.
+        count = max(count, min(2 * count, int(np.count_nonzero(share == share.max()))))
         p = model[np.minimum(idx, len(model) - 1)]
         fitted = kabsch(p, np.broadcast_to(cluster, p.shape), w)
         ok = w.sum(axis=1) >= 6

@@ -576,7 +576,8 @@ class Detector:
 
     def _with_alternatives(self, scene: PreparedScene, template: PreparedTemplate, found: list[Found]) -> list[Found]:
         """One template's instances settled among themselves, each kept one replaced by the best
-        of its near-symmetric turns."""
+        of its near-symmetric turns (itself refined again among them: the turns are refined on
+        its cluster alone, and a pose from another fit is not weighed against them as it is)."""
         c = self.config
         kept = self.resolve(found)[: c.max_instances]
         if template.alternatives is None or not len(template.alternatives):
@@ -592,7 +593,7 @@ class Detector:
             # Refined on the instance's cluster alone: the box around a part in a packed scene
             # also holds its neighbours, which pull the turned pose off.
             cluster = self._segments(scene)[instance.cluster]  # the first segments are the clusters
-            for turn in template.alternatives:
+            for turn in [np.eye(4), *template.alternatives]:
                 turned = self._refine_on_segment(scene, template, instance.scene_from_model @ turn, cluster)
                 other = self._verify(scene, template, turned)
                 if other is not None and other.cluster == instance.cluster and self._choice(other) > self._choice(best):

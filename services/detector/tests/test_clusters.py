@@ -98,6 +98,37 @@ def test_the_pose_that_fits_the_cluster_best_stays_however_the_view_ranks_it(box
     assert offsets[0] > 0.004 and offsets[1] < 1e-6  # the view's best first, the best fit second
 
 
+def test_starts_tied_at_a_wide_threshold_all_go_on_not_only_the_first(box_surface: Callable) -> None:
+    """At the wide early thresholds a half-turned pose pairs every cluster point, as the true
+    one does; a cut through that tie must not keep only the starts that come first."""
+    from scipy.spatial import cKDTree
+
+    from telepick.detector.clusters import batched_icp
+    from telepick.transforms import rotation_angle_deg
+
+    body, _ = box_surface(np.array([0.06, 0.04, 0.025]), 0.002)
+    bump, _ = box_surface(np.array([0.01, 0.01, 0.01]), 0.002)
+    model = np.vstack([body, bump + [0.022, 0.0, 0.0175]])  # a cube on top at one end: no half turn
+    rng = np.random.default_rng(0)
+
+    def pose(yaw_deg: float, shift: np.ndarray) -> np.ndarray:
+        a = np.radians(yaw_deg)
+        out = np.eye(4)
+        out[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+        out[:3, 3] = shift
+        return out
+
+    turned = [pose(180.0 + rng.uniform(-2, 2), rng.uniform(-0.001, 0.001, 3)) for _ in range(20)]
+    starts = np.stack([*turned, pose(4.0, np.array([0.002, 0.0, 0.0]))])  # the near start comes last
+    poses, share = batched_icp(
+        starts, model, cKDTree(model), model, thresholds=[0.02, 0.006, 0.004], keep=[15, 4, 1]
+    )
+    # The near start's fit (the half turns end over 170 degrees off, and pair fewer points).
+    assert share[0] > 0.99
+    assert rotation_angle_deg(poses[0][:3, :3]) < 4.0
+    assert np.linalg.norm(poses[0][:3, 3]) < 2e-3
+
+
 def test_twin_fused_scan_every_part_found_where_it_lies() -> None:
     """Full detection on a fused twin scan (the demo's setting) against the twin's truth."""
     from scipy.spatial import cKDTree
@@ -165,8 +196,9 @@ def test_a_flipped_part_in_a_packed_view_is_turned_back_on_its_own_cluster() -> 
 
 def test_a_larger_part_sunk_into_the_table_does_not_take_a_smaller_ones_cluster() -> None:
     """In the twin's cluttered view 0, tless_obj_21 posed on tless_obj_19's points explains
-    them as well as the right part, but only by reaching 8 mm into the table, where the plane
-    cut left no points that could refute it; refused for that, the cluster goes to obj_19."""
+    them, but only by reaching 8 mm into the table, where the plane cut left no points that
+    could refute it: without the check (``max_sink_m``) it is one of obj_21's instances; with
+    it that pose is refused, and the cluster goes to obj_19."""
     from telepick.detector.bench import mssd, symmetries
     from telepick.detector.config import DetectionConfig
     from telepick.detector.detector import Detector
@@ -177,22 +209,20 @@ def test_a_larger_part_sunk_into_the_table_does_not_take_a_smaller_ones_cluster(
     scene = make_scene(seed=0, objects=4, kind="view", elevation_deg=25.0, clutter=True)
     small = next(o for o in scene.objects if o.name == "tless_obj_19")
     catalogue = object_catalogue()
-
-    def detect(config: DetectionConfig) -> list:
-        detector = Detector(config)
-        templates = []
-        for name in sorted({o.name for o in scene.objects}):
-            model = load_model(asset_path(catalogue[name]))
-            templates.append(detector.prepare_template(name, model.points, normals=model.normals))
-        prepared = detector.prepare_scene(scene.points, colours=scene.colours, normals=scene.normals)
-        return detector.detect(prepared, templates)
+    detector = Detector()
+    templates = {}
+    for name in sorted({o.name for o in scene.objects}):
+        model = load_model(asset_path(catalogue[name]))
+        templates[name] = detector.prepare_template(name, model.points, normals=model.normals)
+    prepared = detector.prepare_scene(scene.points, colours=scene.colours, normals=scene.normals)
 
     def near(found: list, name: str) -> list:
         return [f for f in found if f.name == name and np.linalg.norm(f.scene_from_model[:3, 3] - small.world_from_object[:3, 3]) < 0.02]
 
-    unchecked = detect(DetectionConfig(max_sink_m=1.0))
-    assert near(unchecked, "tless_obj_21") and not near(unchecked, "tless_obj_19")
-    found = detect(DetectionConfig())
+    unchecked = Detector(DetectionConfig(max_sink_m=1.0)).detect_template(prepared, templates["tless_obj_21"])
+    [sunk] = near(unchecked, "tless_obj_21")
+    assert detector.verify_pose(prepared, templates["tless_obj_21"], sunk.scene_from_model) is None
+    found = detector.detect(prepared, list(templates.values()))
     assert not near(found, "tless_obj_21")
     [mine] = near(found, "tless_obj_19")
     vertices, triangles = read_mesh(asset_path(catalogue["tless_obj_19"]))

@@ -530,3 +530,28 @@ def test_a_fit_onto_the_scene_that_flies_off_a_slender_part_keeps_its_start(box_
     fitted = detector._refine_onto_scene(scene, template, truth)
     assert np.linalg.norm(fitted[:3, 3] - truth[:3, 3]) < 0.003
     assert detector.verify_pose(scene, template, fitted) is not None
+
+
+def test_a_kept_instance_is_refined_again_on_its_cluster_as_its_turns_are(box_world, ray_cast) -> None:
+    """The kept pose and its near-symmetric turns are weighed after the same refinement, on
+    the instance's cluster alone: a pose kept 2 mm off (as a fit on the box around it can
+    leave it) ends on the part, though no turn fits better than it."""
+    import dataclasses
+
+    import open3d as o3d
+
+    from telepick.detector.detector import Detector
+
+    block = o3d.geometry.TriangleMesh.create_box(0.06, 0.04, 0.03)
+    truth = _pose((0.0, 0.0, 20.0), (0.01, -0.02, 0.0))
+    detector = Detector()
+    _, scene, template, _ = _seen_on_a_table(detector, block, truth, 0.6, 3, box_world, ray_cast)
+    quarter = _pose((0.0, 0.0, 90.0), (0.0, 0.0, 0.0))  # no symmetry of a 6 x 4 cm block
+    template = dataclasses.replace(template, alternatives=quarter[None])
+    off = truth.copy()
+    off[:3, 3] += [0.0015, -0.0013, 0.0]
+    kept_off = detector.verify_pose(scene, template, off)
+    assert kept_off is not None and kept_off.cluster >= 0
+    kept = detector._with_alternatives(scene, template, [kept_off])
+    assert len(kept) == 1
+    assert np.linalg.norm(kept[0].scene_from_model[:3, 3] - truth[:3, 3]) < 0.0008
