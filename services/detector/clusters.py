@@ -292,7 +292,8 @@ def batched_icp(
 
     Iteration ``i`` pairs each cluster point with its nearest model point within
     ``thresholds[i]`` and keeps the ``keep[i]`` best hypotheses (by the share of cluster
-    points paired; all that tie at the best share, up to twice that many) for the next.
+    points paired; all that tie at the best share, up to twice that many, and past that the
+    closest of them) for the next.
     Returns (poses, share of cluster points within the last threshold), best first.
 
     ``view`` (poses -> score, higher better), scored once at iteration ``view_from`` and
@@ -322,8 +323,12 @@ def batched_icp(
         w = np.isfinite(d).astype(float)
         share = w.mean(axis=1)
         # At the wide early thresholds most starts pair every point, and a cut through those
-        # ties would keep the first starts, not the closest: they all go on, up to twice the count.
-        count = max(count, min(2 * count, int(np.count_nonzero(share == share.max()))))
+        # ties would keep the first starts, not the closest: they all go on, up to twice the
+        # count; past that (a small part: most starts tie down to a few mm) the cut goes by how
+        # close the pairs lie, unpaired points counting the whole threshold.
+        tied = int(np.count_nonzero(share == share.max()))
+        closeness = np.where(w > 0, d, threshold).mean(axis=1) if tied > 2 * count else np.zeros(len(share))
+        count = max(count, min(2 * count, tied))
         p = model[np.minimum(idx, len(model) - 1)]
         fitted = kabsch(p, np.broadcast_to(cluster, p.shape), w)
         ok = w.sum(axis=1) >= 6
@@ -333,13 +338,14 @@ def batched_icp(
             tie = share >= share.max() - view_gap
             score = np.full(len(poses), -np.inf) if score is None else score
             score[tie] = view(poses[tie])
+        by_share = np.lexsort((closeness, -share))
         if score is None:
-            order = np.argsort(-share, kind="stable")[:count]
+            order = by_share[:count]
         else:
             # Ties first (by view), then the rest by share.
             tie = share >= share.max() - view_gap
-            order = np.lexsort((-share, -np.where(tie, score, -np.inf), ~tie))[:count]
-            missing = [j for j in np.argsort(-share, kind="stable")[: min(share_kept, count - 1)] if j not in order]
+            order = np.lexsort((closeness, -share, -np.where(tie, score, -np.inf), ~tie))[:count]
+            missing = [j for j in by_share[: min(share_kept, count - 1)] if j not in order]
             if missing:
                 order = np.r_[order[:1], missing, order[1 : count - len(missing)]]
             score = score[order]

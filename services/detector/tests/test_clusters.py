@@ -129,6 +129,23 @@ def test_starts_tied_at_a_wide_threshold_all_go_on_not_only_the_first(box_surfac
     assert np.linalg.norm(poses[0][:3, 3]) < 2e-3
 
 
+def test_of_starts_that_pair_every_point_the_closest_goes_on(box_surface: Callable) -> None:
+    """A small part pairs every cluster point within the wide early thresholds from most
+    starts: where more tie than twice the count kept, the cut goes to the starts whose pairs
+    lie closest, not to the first."""
+    from scipy.spatial import cKDTree
+
+    from telepick.detector.clusters import batched_icp
+
+    model, _ = box_surface(np.array([0.03, 0.02, 0.015]), 0.001)
+    farther, farthest, nearer = np.eye(4), np.eye(4), np.eye(4)
+    farther[:3, 3], farthest[:3, 3], nearer[:3, 3] = [0.004, 0.003, 0.0], [-0.004, 0.004, 0.0], [0.001, 0.0, 0.0]
+    starts = np.stack([farther, farthest, nearer])
+    poses, share = batched_icp(starts, model, cKDTree(model), model, thresholds=[0.02], keep=[1])
+    assert share[0] == 1.0
+    assert np.linalg.norm(poses[0][:3, 3]) < 0.001  # the nearer start's fit, first
+
+
 def test_twin_fused_scan_every_part_found_where_it_lies() -> None:
     """Full detection on a fused twin scan (the demo's setting) against the twin's truth."""
     from scipy.spatial import cKDTree
