@@ -293,8 +293,8 @@ def batched_icp(
     Iteration ``i`` pairs each cluster point with its nearest model point within
     ``thresholds[i]`` and keeps the ``keep[i]`` best hypotheses (by the share of cluster
     points paired; all that tie at the best share, up to twice that many, and past that the
-    closest of them) for the next.
-    Returns (poses, share of cluster points within the last threshold), best first.
+    closest of them) for the next. Returns (poses, share of cluster points within the last
+    threshold), best first.
 
     ``view`` (poses -> score, higher better), scored once at iteration ``view_from`` and
     again on the survivors, breaks the ties from then on: hypotheses within ``view_gap`` of the

@@ -364,10 +364,10 @@ class Detector:
             pool = np.ones(len(cloud), dtype=bool)  # where the first plane is looked for
             retries = c.support_retries
             for _ in range(c.max_planes + c.support_retries):
-                found = None
-                if pool.sum() >= 3:
-                    found = fit_plane_ransac(cloud.points[pool], distance_m=c.plane_distance_m, sample=c.plane_sample)
-                if found is None or len(cloud) < 3:
+                if pool.sum() < 3:
+                    break
+                found = fit_plane_ransac(cloud.points[pool], distance_m=c.plane_distance_m, sample=c.plane_sample)
+                if found is None:
                     break
                 plane, inliers = found[0], np.zeros(len(cloud), dtype=bool)
                 inliers[np.flatnonzero(pool)[found[1]]] = True

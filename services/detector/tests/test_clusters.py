@@ -102,6 +102,7 @@ def test_starts_tied_at_a_wide_threshold_all_go_on_not_only_the_first(box_surfac
     """At the wide early thresholds a half-turned pose pairs every cluster point, as the true
     one does; a cut through that tie must not keep only the starts that come first."""
     from scipy.spatial import cKDTree
+    from scipy.spatial.transform import Rotation
 
     from telepick.detector.clusters import batched_icp
     from telepick.transforms import rotation_angle_deg
@@ -112,10 +113,8 @@ def test_starts_tied_at_a_wide_threshold_all_go_on_not_only_the_first(box_surfac
     rng = np.random.default_rng(0)
 
     def pose(yaw_deg: float, shift: np.ndarray) -> np.ndarray:
-        a = np.radians(yaw_deg)
         out = np.eye(4)
-        out[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
-        out[:3, 3] = shift
+        out[:3, :3], out[:3, 3] = Rotation.from_euler("z", yaw_deg, degrees=True).as_matrix(), shift
         return out
 
     turned = [pose(180.0 + rng.uniform(-2, 2), rng.uniform(-0.001, 0.001, 3)) for _ in range(20)]
