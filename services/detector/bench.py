@@ -38,7 +38,7 @@ from telepick.objectdb.files import load_model
 from telepick.robot.assets import asset_path, object_catalogue, read_mesh
 from telepick.transforms import rotation_angle_deg
 
-from .config import DetectionConfig
+from .config import DetectionConfig, part_diameter
 from .detector import Detector
 from .keypoints import iss_keypoints
 from .offline import detect_files
@@ -270,9 +270,10 @@ def _detect_share(args: tuple) -> float:
     the CPU time it took."""
     start = time.process_time()
     points, colours, normals, names = args
-    detector = Detector(DetectionConfig(workers=SCALE_OUT_WORKERS))
-    scene = detector.prepare_scene(points, colours=colours, normals=normals)
     templates = _templates(sorted(set(names)))
+    config = DetectionConfig(workers=SCALE_OUT_WORKERS).for_parts(part_diameter(p) for p, _ in templates.values())
+    detector = Detector(config)
+    scene = detector.prepare_scene(points, colours=colours, normals=normals)
     prepared = [detector.prepare_template(n, *templates[n][:1], normals=templates[n][1]) for n in names]
     detector.detect(scene, prepared)
     return time.process_time() - start
@@ -284,8 +285,9 @@ def run_bench(*, as_json: bool = False, scenes: int = 4, instances: int = 1, bas
     syms = {name: symmetries(*read_mesh(asset_path(path))) for name, path in catalogue.items()}
     rows: dict[str, dict] = {}
     table1: list[dict] = []
-    detector = Detector()
     all_templates = _templates(sorted(catalogue))
+    # The request's resolution from every shipped part (7-15 cm: voxel_m), so one preparation serves all scenes.
+    detector = Detector(DetectionConfig().for_parts(part_diameter(p) for p, _ in all_templates.values()))
     prepared_all = {n: detector.prepare_template(n, p, normals=q) for n, (p, q) in all_templates.items()}
     scored: dict[str, list[dict]] = {}
     for kind in ("view", "fused", "cluttered"):

@@ -374,11 +374,14 @@ def _extent(points: np.ndarray, *, turned: bool = False) -> float:
     their principal axes' box (a part turned 45 degrees about the vertical fills a larger box
     in the scene's axes)."""
     extent = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
-    if turned:
-        centre, axes = principal_frame(points)
-        local = (points - centre) @ axes
-        extent = min(extent, float(np.linalg.norm(local.max(axis=0) - local.min(axis=0))))
-    return extent
+    return min(extent, principal_extent(points)) if turned else extent
+
+
+def principal_extent(points: np.ndarray) -> float:
+    """Diagonal of the points' box in their principal axes."""
+    centre, axes = principal_frame(points)
+    local = (points - centre) @ axes
+    return float(np.linalg.norm(local.max(axis=0) - local.min(axis=0)))
 
 
 def segments(

@@ -2,18 +2,27 @@
 
 Defaults are the paper's where it gives them (colour SHOT, squared descriptor distance < 0.45)
 and otherwise tuned on the twin's T-LESS parts (7-15 cm across) seen by its noisy stereo
-sensor: a 4 mm working voxel, supports and Hough bins relative to each template's diameter.
+sensor: a 4 mm working voxel (finer for a request of parts under 7 cm), supports and Hough
+bins relative to each template's diameter.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from typing import ClassVar
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from telepick.config import ServiceSettings
 
-__all__ = ["DetectionConfig", "DetectorSettings", "ScaleOutConfig"]
+__all__ = ["DetectionConfig", "DetectorSettings", "ScaleOutConfig", "part_diameter"]
+
+
+def part_diameter(points: np.ndarray) -> float:
+    """A template's size for :meth:`DetectionConfig.for_parts`: its points' box diagonal."""
+    points = np.asarray(points, dtype=np.float64)
+    return float(np.linalg.norm(np.ptp(points, axis=0))) if len(points) else np.inf
 
 
 class _Section(BaseModel):
@@ -27,7 +36,20 @@ class DetectionConfig(_Section):
     of any size (each template gets its own radii, rounded to ``radius_step_m``).
     """
 
-    voxel_m: float = Field(default=0.004, gt=0, description="Working resolution of scene and templates")
+    voxel_m: float = Field(
+        default=0.004, gt=0,
+        description="Working resolution of scene and templates (at most: see part_voxels)",
+    )
+    part_voxels: float = Field(
+        default=18.0, ge=0,
+        description="A request's smallest template spans about this many working voxels or more (finer down to "
+        "min_voxel_m: a 5 cm part at 4 mm is a dozen voxels across, too few to tell its turns apart; 0: voxel_m always)",
+    )
+    min_voxel_m: float = Field(
+        default=0.003, gt=0,
+        description="The finest working voxel part_voxels sets (at 2.5 mm the view test saw through true poses of small parts)",
+    )
+    voxel_step_m: float = Field(default=0.0005, gt=0, description="part_voxels' voxels are multiples of this")
     blas_threads: int = Field(
         default=1, ge=0,
         description="BLAS threads while detecting (0: as they are): its products are small, threads only wait",
@@ -229,7 +251,9 @@ class DetectionConfig(_Section):
         default=True, description="Judge poses by what the sensor could see of them (single views only)"
     )
     min_visible_fitness: float = Field(
-        default=0.45, ge=0, le=1, description="Least share of the model points the sensor could see that are supported"
+        default=0.4, ge=0, le=1,
+        description="Least share of the model points the sensor could see that are supported (the twin's stereo "
+        "matched 43 % of a true part's visible surface in a plain view)",
     )
     max_see_through: float = Field(
         default=0.12, ge=0, le=1, description="Most share of those where the sensor saw past the model's surface"
@@ -244,7 +268,9 @@ class DetectionConfig(_Section):
     cluster_radius_m: float = Field(default=0.012, gt=0, description="Points closer than this join a cluster")
     cluster_min_points: int = Field(default=40, ge=1, description="Smaller clusters (at the working voxel) are noise")
     cluster_extent_factor: float = Field(
-        default=1.3, gt=0, description="Clusters larger than this x the template's diameter hold several objects"
+        default=1.3, gt=0,
+        description="Clusters larger than this x the template's span (the larger of its box diagonals in its own and "
+        "in its principal axes) hold several objects",
     )
     cluster_merge_gap_m: float = Field(
         default=0.03, ge=0,
@@ -365,6 +391,18 @@ class DetectionConfig(_Section):
         description="Single views: refine the normals' estimate of the sensor to the position that sees one depth layer",
     )
     viewpoint_refine_sample: int = Field(default=6000, ge=0, description="Points the refinement uses (0: all)")
+
+    def for_parts(self, diameters_m: Iterable[float]) -> DetectionConfig:
+        """These settings for a request whose templates are this large across: ``voxel_m`` made
+        finer where the smallest would span under ``part_voxels`` voxels (the same request
+        always gets the same resolution, however it is shared out)."""
+        smallest = min(diameters_m, default=np.inf)
+        if self.part_voxels <= 0 or not np.isfinite(smallest):
+            return self
+        # In steps (nearest), so that requests of similar parts share their preparations.
+        steps = max(round(smallest / self.part_voxels / self.voxel_step_m), 1)
+        voxel = min(self.voxel_m, max(self.min_voxel_m, round(steps * self.voxel_step_m, 9)))
+        return self if voxel == self.voxel_m else self.model_copy(update={"voxel_m": voxel})
 
 
 class ScaleOutConfig(_Section):

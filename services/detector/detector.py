@@ -68,6 +68,7 @@ from .clusters import (
     initial_poses,
     occupancy,
     occupancy_support,
+    principal_extent,
     rest_rotations,
     resting_poses,
     segments,
@@ -716,7 +717,7 @@ class Detector:
         found: list[Found] = []
         every = self._segments(scene)
         covered: dict[int, float] = {}  # cluster -> the share of it this template's best instance explains
-        largest = c.cluster_extent_factor * template.diameter_m
+        largest = self._one_object_extent(template)
         for segment in every:
             members = segment.members
             if segment.extent > largest or len(members) < c.min_inliers // 2:
@@ -803,7 +804,9 @@ class Detector:
         c = self.config
         if scene.plane is None or template.rests is None or not len(template.rests) or c.packed_refine == 0:
             return []
-        largest = c.cluster_extent_factor * template.diameter_m
+        # Over this, a cluster may hold several parts (its extent measured as the template's
+        # diameter is: an L-shaped part's own cluster reaches 1.2 x it, and is tried as one too).
+        several = c.cluster_extent_factor * template.diameter_m
         apart = 0.25 * template.diameter_m
         taken = np.array([f.scene_from_model[:3, 3] for f in known]).reshape(-1, 3)
 
@@ -817,8 +820,8 @@ class Detector:
         up = scene.plane[:3]
         found: list[Found] = []
         for segment in self._segments(scene):
-            if len(segment.labels) > 1 or -1 in segment.labels or segment.extent <= largest:
-                continue  # only whole clusters, and those that hold several objects
+            if len(segment.labels) > 1 or -1 in segment.labels or segment.extent <= several:
+                continue  # only whole clusters, and those that may hold several objects
             cluster = scene.points[segment.members]
             seeds = cluster[grid_subsample(cluster - np.outer(cluster @ up, up), c.packed_seed_spacing_m)]
             rotations, translations = resting_poses(
@@ -1058,7 +1061,7 @@ class Detector:
             owners = owners[owners >= 0]
             if len(owners):
                 owner = int(np.bincount(owners).argmax())
-                if self._segments(scene)[owner].extent > self.config.cluster_extent_factor * template.diameter_m:
+                if self._segments(scene)[owner].extent > self._one_object_extent(template):
                     owner = -1  # several objects: every peak on it may be one
         return fitness, owner
 
@@ -1143,6 +1146,16 @@ class Detector:
         margin = self.config.crop_margin_m
         inside = np.all((local >= template.bbox_min - margin) & (local <= template.bbox_max + margin), axis=1)
         return np.flatnonzero(inside)
+
+    def _one_object_extent(self, template: PreparedTemplate) -> float:
+        """The largest segment extent (``Segment.extent``) that may hold one object of the
+        template: ``cluster_extent_factor`` x the larger of its box diagonals in its own and in
+        its principal axes (found once). A segment's extent is the lesser of its boxes in the
+        scene's and in its principal axes, and an L-shaped part's principal axes are turned from
+        its edges: a step's box in them is 1.2 x its diameter, and a tumbled one's cluster was
+        taken for several objects."""
+        span = _once(template.cache, "span", lambda: max(template.diameter_m, principal_extent(template.points)))
+        return self.config.cluster_extent_factor * span
 
     @staticmethod
     def _hull(template: PreparedTemplate) -> np.ndarray:
@@ -1376,7 +1389,7 @@ class Detector:
             if len(owners):
                 label = int(np.bincount(owners).argmax())
                 held = self._segments(scene)[label]  # the first segments are the clusters
-                if held.extent <= c.cluster_extent_factor * template.diameter_m:
+                if held.extent <= self._one_object_extent(template):
                     # Share of the cluster's points on the posed template's surface.
                     local = transform_points(np.linalg.inv(pose), scene.points[held.members])
                     d, _ = self._fine_tree(template).query(local, distance_upper_bound=c.explained_m, workers=1)

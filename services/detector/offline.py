@@ -22,7 +22,7 @@ import numpy as np
 
 from telepick.errors import InputError
 
-from .config import DetectionConfig
+from .config import DetectionConfig, part_diameter
 from .detector import Detector, Found
 from .template_cache import TemplateCache
 
@@ -112,7 +112,7 @@ def detect_files(
             log.info("a template is over %.0f units across: the files are taken to be in millimetres", MAX_PART_M)
     points = points * scale
     viewpoint = None if viewpoint is None else np.asarray(viewpoint, dtype=float) * scale
-    detector = Detector(config)
+    detector = Detector((config or DetectionConfig()).for_parts(part_diameter(m.points) * scale for _, m in models))
     prepare = detector.prepare_template if cache is None else functools.partial(cache.prepare, detector)
     start = time.perf_counter()
     # The scene and the templates are prepared side by side on the detection's threads (their

@@ -14,8 +14,10 @@ Scale-out: the instance that gets a request (a new model, an ``initialize``) is 
 It finds the live instances through their worker tokens, deals the request's templates out by
 cost (each template's ``Detector.template_cost``, from its size and descriptor support: the
 dearest first, each to the instance with the least work so far; sorted names, sorted instances,
-itself included), sends each peer its share and works on its own meanwhile. A peer's reply holds
-its share's per-template instances before conflicts between templates are settled; the
+itself included), sends each peer its share and the request's working voxel (finer for small
+templates: ``DetectionConfig.for_parts``, from all of the request's) and works on its own
+meanwhile. A peer's reply holds its share's per-template instances before conflicts between
+templates are settled; the
 coordinator re-verifies each of them on its own copy of the scene (deterministic: the same
 scene, template and pose give the same instance) and settles all conflicts at once, so the
 merged result is the same as one instance's. A peer whose token disappears, whose reply is an
@@ -49,7 +51,7 @@ from telepick.messages import Detection, Detections, ObjectTemplate, PointCloud
 from telepick.messages.detector import DetectRequest
 from telepick.messages.objectdb import ObjectChange, ObjectList
 
-from .config import DetectorSettings
+from .config import DetectorSettings, part_diameter
 from .detector import Detector, Found, PreparedScene, PreparedTemplate
 from .sharing import deal
 
@@ -97,16 +99,18 @@ async def run(settings: Settings, bus: Bus) -> None:
     """Serve detections (and shares of peers' requests) until cancelled."""
     cell = settings.bus.cell
     me = _instance_name(settings)
-    detector = Detector(settings.detection)
-    prepared: dict[str, PreparedTemplate] = {}
-    light: dict[str, PreparedTemplate] = {}
+    detector = Detector(settings.detection)  # costs templates; detects at voxel_m
+    detectors = {settings.detection.voxel_m: detector}  # by working voxel (a request's: see for_parts)
+    prepared: dict[tuple[float, str], PreparedTemplate] = {}  # by (working voxel, name)
+    light: dict[tuple[float, str], PreparedTemplate] = {}
     latest: dict[str, object] = {"model": None, "detections": None}
     scenes: dict[tuple, PreparedScene] = {}  # the last scene prepared (shares of one request reuse it)
     lock = asyncio.Lock()
     timeout = settings.scale_out.share_timeout_s
 
     costs: dict[str, float] = {}  # relative work per template (Detector.template_cost), kept until it changes
-    fetched: dict[str, ObjectTemplate] = {}  # templates fetched to cost them, until prepared
+    fetched: dict[str, ObjectTemplate] = {}  # templates fetched to cost or size them, until prepared
+    diameters: dict[str, float] = {}  # of each template's points, kept until it changes
 
     async def fetch(name: str) -> ObjectTemplate:
         if name in fetched:
@@ -115,46 +119,62 @@ async def run(settings: Settings, bus: Bus) -> None:
             return template
         raise InputError(f"the object library has no template {name!r}")
 
-    async def costs_of(names: list[str]) -> dict[str, float]:
-        """Each template's cost (fetched once; a template the library lacks costs 1)."""
-        for name in sorted(set(names) - costs.keys()):
+    async def measure(names: list[str], into: dict[str, float], of: Callable[[np.ndarray], float]) -> None:
+        """``into[name] = of(points)`` for each template not measured yet (fetched once; one the
+        library lacks is left out: its share fails where it is prepared, as it would have)."""
+        for name in sorted(set(names) - into.keys()):
             try:
                 template = fetched[name] = await fetch(name)
             except (InputError, QueryError):
-                continue  # its share fails where it is prepared, as it would have
-            costs[name] = await asyncio.to_thread(detector.template_cost, np.asarray(template.points))
+                continue
+            into[name] = await asyncio.to_thread(of, np.asarray(template.points))
+
+    async def costs_of(names: list[str]) -> dict[str, float]:
+        """Each template's cost (a template the library lacks costs 1)."""
+        await measure(names, costs, detector.template_cost)
         return {name: costs.get(name, 1.0) for name in names}
+
+    async def voxel_of(names: list[str]) -> float:
+        """The request's working voxel (finer for small templates: DetectionConfig.for_parts)."""
+        await measure(names, diameters, part_diameter)
+        return settings.detection.for_parts(diameters[n] for n in names if n in diameters).voxel_m
+
+    def detector_at(voxel: float) -> Detector:
+        if voxel not in detectors:
+            detectors[voxel] = Detector(settings.detection.model_copy(update={"voxel_m": voxel}))
+        return detectors[voxel]
 
     async def library_names() -> list[str]:
         async for listing in bus.query(keys.objectdb_list(cell), ObjectList, timeout_s=5.0):
             return sorted(o.name for o in listing.objects)
         raise InputError("the object library did not answer")
 
-    async def templates_of(names: list[str], *, describe: bool = True) -> list[PreparedTemplate]:
+    async def templates_of(names: list[str], voxel: float, *, describe: bool = True) -> list[PreparedTemplate]:
         store = prepared if describe else light
         out = []
         for name in names:
-            if name not in store and name in prepared:
-                out.append(prepared[name])  # a described template verifies as well
+            key = (voxel, name)
+            if key not in store and key in prepared:
+                out.append(prepared[key])  # a described template verifies as well
                 continue
-            if name not in store:
+            if key not in store:
                 template = await fetch(name)
-                store[name] = await asyncio.to_thread(_prepare, detector, template, describe)
-                if name in prepared:
+                store[key] = await asyncio.to_thread(_prepare, detector_at(voxel), template, describe)
+                if key in prepared:
                     fetched.pop(name, None)  # prepared in full: nothing else needs it
-            out.append(store[name])
+            out.append(store[key])
         return out
 
-    def scene_for(cloud: PointCloud) -> PreparedScene:
-        key = (cloud.stamp_nanos, cloud.frame_id, len(cloud.points))
+    def scene_for(cloud: PointCloud, voxel: float) -> PreparedScene:
+        key = (cloud.stamp_nanos, cloud.frame_id, len(cloud.points), voxel)
         if key not in scenes:
             scenes.clear()
-            scenes[key] = _scene_of(detector, cloud)
+            scenes[key] = _scene_of(detector_at(voxel), cloud)
         return scenes[key]
 
-    async def local_share(cloud: PointCloud, names: list[str]) -> list[Found]:
-        templates = await templates_of(names)
-        return await asyncio.to_thread(lambda: detector.candidates(scene_for(cloud), templates))
+    async def local_share(cloud: PointCloud, names: list[str], voxel: float) -> list[Found]:
+        templates = await templates_of(names, voxel)
+        return await asyncio.to_thread(lambda: detector_at(voxel).candidates(scene_for(cloud, voxel), templates))
 
     async def peer_share(peer: str, request: DetectRequest) -> list[tuple[str, np.ndarray]] | None:
         """The peer's instances as (name, pose), or None when it died, failed or timed out."""
@@ -192,33 +212,35 @@ async def run(settings: Settings, bus: Bus) -> None:
                 raise InputError("the object library has no templates to search for")
             peers = [k.rsplit("/", 1)[-1] for k in await bus.alive(keys.detector_worker(cell), timeout_s=settings.scale_out.discovery_timeout_s)]
             shares = deal(names, [*peers, me], await costs_of(names) if set(peers) - {me} else None)
+            voxel = await voxel_of(names)
             request_id = uuid.uuid4().hex
             remote = {
-                peer: asyncio.ensure_future(
-                    peer_share(peer, DetectRequest(stamp_nanos=time.time_ns(), request_id=request_id, templates=share, cloud=cloud))
-                )
+                peer: asyncio.ensure_future(peer_share(peer, DetectRequest(
+                    stamp_nanos=time.time_ns(), request_id=request_id, templates=share, cloud=cloud, voxel_m=voxel,
+                )))  # fmt: skip
                 for peer, share in shares.items()
                 if peer != me and share
             }
             found: dict[str, list[Found]] = {}
-            own = await local_share(cloud, shares.get(me, []))
+            own = await local_share(cloud, shares.get(me, []), voxel)
             for f in own:
                 found.setdefault(f.name, []).append(f)
             for peer, task in remote.items():
                 result = await task
                 if result is None:  # dead, failed or too slow: its share is redone here
                     log.warning("redoing the share of detector %s (%d templates)", peer, len(shares[peer]))
-                    for f in await local_share(cloud, shares[peer]):
+                    for f in await local_share(cloud, shares[peer], voxel):
                         found.setdefault(f.name, []).append(f)
                     continue
-                checkers = {t.name: t for t in await templates_of(sorted({n for n, _ in result}), describe=False)}
-                scene = scene_for(cloud)
+                names_found = sorted({n for n, _ in result})
+                checkers = {t.name: t for t in await templates_of(names_found, voxel, describe=False)}
+                scene = scene_for(cloud, voxel)
                 for name, pose in result:
-                    instance = await asyncio.to_thread(detector.verify_pose, scene, checkers[name], pose)
+                    instance = await asyncio.to_thread(detector_at(voxel).verify_pose, scene, checkers[name], pose)
                     if instance is not None:
                         found.setdefault(name, []).append(instance)
             # Conflicts between templates settled at once, in the request's template order.
-            merged = detector.resolve([f for name in sorted(names) for f in found.get(name, [])])
+            merged = detector_at(voxel).resolve([f for name in sorted(names) for f in found.get(name, [])])
             message = to_detections(merged, stamp_nanos=time.time_ns(), model_stamp_nanos=cloud.stamp_nanos, frame_id=cloud.frame_id)
             latest["detections"] = message
             bus.publish(keys.detector_detections(cell), message)
@@ -244,7 +266,8 @@ async def run(settings: Settings, bus: Bus) -> None:
         wanted = request.decode(DetectRequest)
         if wanted.cloud is None:
             raise InputError("a share needs the cloud")
-        found = await local_share(wanted.cloud, list(wanted.templates))
+        voxel = wanted.voxel_m or settings.detection.voxel_m
+        found = await local_share(wanted.cloud, list(wanted.templates), voxel)
         return to_detections(found, stamp_nanos=time.time_ns(), model_stamp_nanos=wanted.cloud.stamp_nanos, frame_id=wanted.cloud.frame_id)
 
     async def on_latest(request: Request) -> Detections | None:
@@ -268,10 +291,12 @@ async def run(settings: Settings, bus: Bus) -> None:
 
     async def changes() -> None:
         async for change in bus.subscribe(keys.objectdb_change(cell), ObjectChange):
-            prepared.pop(change.name, None)
-            light.pop(change.name, None)
+            for store in (prepared, light):
+                for key in [k for k in store if k[1] == change.name]:
+                    del store[key]
             costs.pop(change.name, None)
             fetched.pop(change.name, None)
+            diameters.pop(change.name, None)
 
     tokens: list = [
         bus.serve(keys.detector_initialize(cell), on_initialize),

@@ -23,3 +23,6 @@ class DetectRequest(Message):
     request_id: str = ""
     templates: list[str] = Field(default_factory=list, description="Names; empty: the whole library")
     cloud: PointCloud | None = None
+    voxel_m: float | None = Field(
+        default=None, gt=0, description="A share's working voxel, the whole request's (None: the detector's own)"
+    )

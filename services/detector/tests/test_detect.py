@@ -74,3 +74,20 @@ def test_detect_takes_millimetre_files_for_millimetres(tmp_path: Path, part_scen
     r = pose[:3, :3].T @ truth[:3, :3]
     assert np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1))) < 2.0
     assert found["rmse"] > 0.05  # mm, not m
+
+
+def test_a_request_of_small_parts_works_at_a_finer_voxel() -> None:
+    """The working voxel follows the request's smallest template (about 18 voxels across it), in
+    0.5 mm steps between 3 and 4 mm; the twin's parts (7-15 cm) keep 4 mm."""
+    from telepick.detector.config import DetectionConfig
+
+    config = DetectionConfig()
+    assert config.for_parts([0.074, 0.15]) is config
+    assert config.for_parts([0.2, 0.063, 0.1]).voxel_m == 0.0035  # 3.5 mm steps on 63 mm
+    assert config.for_parts([0.054]).voxel_m == 0.003
+    assert config.for_parts([0.02]).voxel_m == config.min_voxel_m == 0.003
+    fine = config.for_parts([0.054])
+    assert fine.model_dump(exclude={"voxel_m"}) == config.model_dump(exclude={"voxel_m"})
+    assert config.for_parts([]) is config and config.for_parts([float("inf")]) is config
+    assert DetectionConfig(part_voxels=0).for_parts([0.02]).voxel_m == 0.004
+    assert DetectionConfig(voxel_m=0.002).for_parts([0.02]).voxel_m == 0.002  # never coarser than asked

@@ -12,10 +12,11 @@ from scipy.spatial.transform import Rotation
 
 from telepick import keys
 from telepick.bus import InMemoryBus, Request
-from telepick.detector.config import DetectorSettings
+from telepick.detector.config import DetectionConfig, DetectorSettings, part_diameter
 from telepick.detector.detector import Detector
 from telepick.detector.service import deal, run
 from telepick.messages import Detections, ObjectTemplate, PointCloud
+from telepick.messages.detector import DetectRequest
 from telepick.objectdb.config import ObjectDbSettings
 from telepick.objectdb.files import sample_surface
 from telepick.objectdb.service import run as run_objectdb
@@ -25,22 +26,22 @@ NAMES = ["tless_obj_06", "tless_obj_19", "tless_obj_25"]
 CELL = "c1"
 
 
-def _templates() -> dict[str, ObjectTemplate]:
+def _templates(scale: float = 1.0) -> dict[str, ObjectTemplate]:
     out = {}
     for name in NAMES:
         vertices, triangles = read_mesh(asset_path(object_catalogue()[name]))
-        points, normals, _ = sample_surface(vertices, triangles, count=12000, seed=1)
+        points, normals, _ = sample_surface(vertices * scale, triangles, count=12000, seed=1)
         out[name] = ObjectTemplate(stamp_nanos=1, name=name, points=points.astype(np.float32), normals=normals.astype(np.float32))
     return out
 
 
-def _scene(templates: dict[str, ObjectTemplate]) -> tuple[PointCloud, dict[str, np.ndarray]]:
-    """The three parts, sampled anew with noise, 25 cm apart at known poses."""
+def _scene(scale: float = 1.0) -> tuple[PointCloud, dict[str, np.ndarray]]:
+    """The three parts (``scale`` x their size), sampled anew with noise, 25 cm apart at known poses."""
     rng = np.random.default_rng(3)
     clouds, truth = [], {}
     for i, name in enumerate(NAMES):
         vertices, triangles = read_mesh(asset_path(object_catalogue()[name]))
-        points, _, _ = sample_surface(vertices, triangles, count=8000, seed=10 + i)
+        points, _, _ = sample_surface(vertices * scale, triangles, count=8000, seed=10 + i)
         pose = np.eye(4)
         pose[:3, :3] = Rotation.random(random_state=20 + i).as_matrix()
         pose[:3, 3] = [0.25 * i, 0.0, 0.5]
@@ -55,18 +56,21 @@ def _settings(instance: str) -> DetectorSettings:
     return settings
 
 
-@pytest.fixture(scope="module")
-def data() -> tuple[dict[str, ObjectTemplate], PointCloud, dict[str, np.ndarray], list]:
-    templates = _templates()
-    cloud, truth = _scene(templates)
-    # What one detector finds, straight from the pipeline (the reference for every merge).
-    detector = Detector(_settings("x").detection)
+def _one_detector(config: DetectionConfig, templates: dict[str, ObjectTemplate], cloud: PointCloud) -> list:
+    """What one detector finds, straight from the pipeline (the reference for every merge)."""
+    detector = Detector(config)
     prepared = [
         detector.prepare_template(n, np.asarray(t.points, float), normals=np.asarray(t.normals, float))
         for n, t in sorted(templates.items())
     ]
-    scene = detector.prepare_scene(np.asarray(cloud.points, float))
-    return templates, cloud, truth, detector.detect(scene, prepared)
+    return detector.detect(detector.prepare_scene(np.asarray(cloud.points, float)), prepared)
+
+
+@pytest.fixture(scope="module")
+def data() -> tuple[dict[str, ObjectTemplate], PointCloud, dict[str, np.ndarray], list]:
+    templates = _templates()
+    cloud, truth = _scene()
+    return templates, cloud, truth, _one_detector(_settings("x").detection, templates, cloud)
 
 
 async def _library(bus: InMemoryBus, tmp_path: Path, templates: dict[str, ObjectTemplate]) -> asyncio.Task:
@@ -142,24 +146,16 @@ def test_two_instances_share_a_request_and_a_dying_one_is_redone(tmp_path: Path,
         a = asyncio.create_task(run(_settings("a"), bus))
         b = asyncio.create_task(run(_settings("b"), bus))
         await asyncio.sleep(0.05)
-        shares: list[list[str]] = []
         b_share = bus.watch_liveliness(keys.detector_worker(CELL, "b"))  # (b serves its share itself)
         [merged] = [m async for m in bus.query(keys.detector_initialize(CELL), Detections, payload=_request(cloud), timeout_s=120)]
         _same(merged, reference)  # two instances: the same result as one
         b_share.close()
 
         # A third instance that takes its share and dies without answering: redone by "a".
-        token = bus.declare_token(keys.detector_worker(CELL, "c"))
-
-        async def dying(request: Request) -> Detections:
-            shares.append(list(request.decode(type(_request(cloud))).templates))
-            token.undeclare()
-            await asyncio.sleep(3600)
-            raise AssertionError("unreachable")
-
-        bus.serve(keys.detector_share(CELL, "c"), dying)
+        requests = _dying_peer(bus, "c")
         [merged] = [m async for m in bus.query(keys.detector_initialize(CELL), Detections, payload=_request(cloud), timeout_s=120)]
         costs = {n: Detector(_settings("a").detection).template_cost(np.asarray(t.points)) for n, t in templates.items()}
+        shares = [list(r.templates) for r in requests]
         assert shares == [deal(NAMES, ["a", "b", "c"], costs)["c"]] and shares[0]
         _same(merged, reference)
         for task in (a, b, library):
@@ -169,7 +165,54 @@ def test_two_instances_share_a_request_and_a_dying_one_is_redone(tmp_path: Path,
     asyncio.run(scenario())
 
 
-def _request(cloud: PointCloud):  # noqa: ANN202
-    from telepick.messages.detector import DetectRequest
-
+def _request(cloud: PointCloud) -> DetectRequest:
     return DetectRequest(stamp_nanos=7, cloud=cloud)
+
+
+def _dying_peer(bus: InMemoryBus, name: str) -> list[DetectRequest]:
+    """A detector instance that takes its share and is gone without answering (its token
+    undeclared); the shares it took, as they come."""
+    token = bus.declare_token(keys.detector_worker(CELL, name))
+    requests: list[DetectRequest] = []
+
+    async def dying(request: Request) -> Detections:
+        requests.append(request.decode(DetectRequest))
+        token.undeclare()
+        await asyncio.sleep(3600)
+        raise AssertionError("unreachable")
+
+    bus.serve(keys.detector_share(CELL, name), dying)
+    return requests
+
+
+def test_a_request_of_small_parts_is_detected_finer_by_every_share(tmp_path: Path) -> None:
+    """Parts of 4.5-5.5 cm: the request's working voxel is finer (DetectionConfig.for_parts), the
+    share sent to a peer says so, and the merged result is one detector's at that voxel."""
+    templates = _templates(scale=0.5)
+    cloud, truth = _scene(scale=0.5)
+    config = _settings("x").detection
+    fine = config.for_parts(part_diameter(t.points) for t in templates.values())
+    assert fine.voxel_m < config.voxel_m
+    reference = _one_detector(fine, templates, cloud)
+    assert sorted(f.name for f in reference) == NAMES
+    for f in reference:
+        assert np.linalg.norm(f.scene_from_model[:3, 3] - truth[f.name][:3, 3]) < 0.01
+    coarse = _one_detector(config, templates, cloud)
+    assert len(coarse) != len(reference) or not all(  # (else the voxel would go untested)
+        np.allclose(a.scene_from_model, b.scene_from_model, atol=1e-9) for a, b in zip(coarse, reference, strict=True)
+    )
+
+    async def scenario() -> None:
+        bus = InMemoryBus()
+        library = await _library(bus, tmp_path, templates)
+        a = asyncio.create_task(run(_settings("a"), bus))
+        await asyncio.sleep(0.05)
+        shares = _dying_peer(bus, "c")  # its share is redone by "a"
+        [merged] = [m async for m in bus.query(keys.detector_initialize(CELL), Detections, payload=_request(cloud), timeout_s=120)]
+        assert len(shares) == 1 and shares[0].templates and shares[0].voxel_m == fine.voxel_m
+        _same(merged, reference)
+        for task in (a, library):
+            task.cancel()
+        await asyncio.gather(a, library, return_exceptions=True)
+
+    asyncio.run(scenario())

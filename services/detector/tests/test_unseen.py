@@ -10,6 +10,7 @@ from scipy.spatial.transform import Rotation
 from telepick.detector.bench import (
     _closest_symmetric,
     _errors,
+    mssd,
     score,
     symmetries,
     unseen_scene,
@@ -79,18 +80,38 @@ def test_detect_finds_made_up_parts_in_a_scene_sampled_from_meshes(tmp_path: Pat
     """A scene made the way a check with its own meshes may make it: the surfaces of a table
     slab (every face, its underside too) and of three made-up parts on it, sampled at random,
     no sensor, no normals. Each part is found once, within 3 mm of where it was put."""
+    parts = unseen_parts(31)
+    places = ((-0.12, -0.05), (0.1, -0.08), (0.0, 0.12))
+    _found_where_put(parts, *_sampled_scene(parts, places, tmp_path, seed=2))
+
+
+def test_detect_finds_small_made_up_parts_at_the_requests_finer_voxel(tmp_path: Path) -> None:
+    """Four made-up parts scaled to 5 cm across, sampled as above: the request works at 3 mm
+    (DetectionConfig.for_parts), and finds each where it was put (at 4 mm the cam was found turned wrongly)."""
+    from telepick.detector.config import part_diameter
+
+    parts = {name: (v * (0.05 / part_diameter(v)), t) for name, (v, t) in unseen_parts(33).items()}
+    places = ((-0.1, -0.05), (0.08, -0.08), (0.0, 0.1), (0.1, 0.06))
+    _found_where_put(parts, *_sampled_scene(parts, places, tmp_path, seed=33))
+
+
+def _sampled_scene(
+    parts: dict[str, tuple[np.ndarray, np.ndarray]], places: tuple, folder: Path, *, seed: int
+) -> tuple[dict, dict[str, np.ndarray]]:
+    """The table slab and the first parts (by name) at ``places``, randomly turned, their
+    surfaces sampled with 0.3 mm noise into a PLY of bare points; ``detect_files``' JSON on it
+    and the parts' poses."""
     import open3d as o3d
 
     from telepick.detector.offline import detect_files
     from telepick.objectdb.files import sample_surface
     from telepick.robot.world import box_mesh
 
-    parts = unseen_parts(31)
-    files = write_parts(parts, tmp_path)
-    rng = np.random.default_rng(2)
+    files = write_parts(parts, folder)
+    rng = np.random.default_rng(seed)
     table_vertices, table_triangles = box_mesh((0.5, 0.5, 0.03))
     meshes, truth = [(table_vertices - [0, 0, 0.015], table_triangles)], {}
-    for name, (x, y) in zip(sorted(parts)[:3], ((-0.12, -0.05), (0.1, -0.08), (0.0, 0.12)), strict=True):
+    for name, (x, y) in zip(sorted(parts)[: len(places)], places, strict=True):
         vertices, triangles = parts[name]
         pose = np.eye(4)
         pose[:3, :3] = Rotation.from_euler("z", rng.uniform(0, 360), degrees=True).as_matrix()
@@ -99,18 +120,49 @@ def test_detect_finds_made_up_parts_in_a_scene_sampled_from_meshes(tmp_path: Pat
         meshes.append((vertices @ pose[:3, :3].T + pose[:3, 3], triangles))
     points = np.vstack([sample_surface(v, t, count=int(4e5 * _area(v, t)), seed=i)[0] for i, (v, t) in enumerate(meshes)])
     points += rng.normal(0, 0.0003, points.shape)
-    scene_file = tmp_path / "sampled.ply"
+    scene_file = folder / "sampled.ply"
     o3d.io.write_point_cloud(str(scene_file), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)))
-    answer = detect_files(scene_file, sorted(files.items()))
+    return detect_files(scene_file, sorted(files.items())), truth
+
+
+def _found_where_put(parts: dict, answer: dict, truth: dict[str, np.ndarray]) -> None:
+    """Each part found once, within 3 mm and turned right (MSSD under 0.1 x its diameter)."""
     found = {d["name"]: np.asarray(d["pose"]) for d in answer["detections"]}
-    assert len(found) == len(answer["detections"]) == 3 and set(found) == set(truth), answer
+    assert len(found) == len(answer["detections"]) == len(truth) and set(found) == set(truth), answer
     for name, pose in found.items():
         vertices = parts[name][0]
-        closest = _closest_symmetric(pose, truth[name], vertices, symmetries(*parts[name]))
-        translation, _ = _errors(pose, closest)
+        syms = symmetries(*parts[name])
+        translation, _ = _errors(pose, _closest_symmetric(pose, truth[name], vertices, syms))
         assert translation < 0.003, (name, translation)
+        assert mssd(vertices, pose, truth[name], syms) < 0.1 * np.linalg.norm(np.ptp(vertices, axis=0)), name
 
 
 def _area(vertices: np.ndarray, triangles: np.ndarray) -> float:
     a, b, c = (vertices[triangles[:, i]] for i in range(3))
     return float(np.linalg.norm(np.cross(b - a, c - a), axis=1).sum() / 2)
+
+
+def test_detect_finds_a_tumbled_step_in_a_ray_cast_view(tmp_path: Path, box_world, ray_cast) -> None:  # noqa: ANN001
+    """A step (two boxes: an L-shaped section) lying tumbled on a table, seen from one pinhole
+    camera 70 cm away (640 x 480 rays, 0.5 mm noise along them), as bare points. Its principal
+    axes are turned from its edges, so its box in them is 1.2 x its diameter; its cluster (1.34 x
+    the diameter) was taken for several parts, and no generator started near it."""
+    import open3d as o3d
+
+    from telepick.detector.offline import detect_files
+    from telepick.robot.world import box_mesh
+
+    (low, low_faces), (riser, riser_faces) = box_mesh((0.05, 0.05, 0.012)), box_mesh((0.025, 0.05, 0.028))
+    step = (np.vstack([low + [0.025, 0.025, 0.006], riser + [0.0125, 0.025, 0.026]]), np.vstack([low_faces, riser_faces + 8]))
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_euler("xyz", [142.4, -25.2, 69.6], degrees=True).as_matrix()
+    pose[:3, 3] = [-0.023, -0.053, -(step[0] @ pose[:3, :3].T)[:, 2].min()]
+    posed = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(step[0] @ pose[:3, :3].T + pose[:3, 3]), o3d.utility.Vector3iVector(step[1])
+    )
+    world = box_world([((0.6, 0.6, 0.02), (0.0, 0.0, -0.01))], posed)
+    rng = np.random.default_rng(0)
+    points, _ = ray_cast(world, np.array([-0.355, 0.402, 0.45]), fov_deg=55.0, noise=lambda t: rng.normal(0, 0.0005, t.shape))
+    o3d.io.write_point_cloud(str(tmp_path / "view.ply"), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)))
+    answer = detect_files(tmp_path / "view.ply", sorted(write_parts({"step": step}, tmp_path).items()))
+    _found_where_put({"step": step}, answer, {"step": pose})

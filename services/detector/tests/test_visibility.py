@@ -99,3 +99,22 @@ def test_view_evidence_breaks_the_batched_icp_tie_of_a_pose_lifted_onto_its_bott
         view_gap=c.cluster_share_gap,
     )  # fmt: skip
     assert abs(ranked[0][2, 3] - resting[2, 3]) < 0.003
+
+
+def test_a_part_the_stereo_saw_in_patches_is_accepted_at_its_true_pose() -> None:
+    """The twin's view 6: its stereo matched 43 % of obj_09's visible surface (the rest is holes),
+    so its true pose is verified (min_visible_fitness), while the pose turned upside down in place
+    is refused (the sensor sees past it)."""
+    from telepick.detector.bench import _templates, bench_scene
+    from telepick.detector.detector import Detector
+
+    scene = bench_scene("view", 6)
+    [part] = [o for o in scene.objects if o.name == "tless_obj_09"]
+    detector = Detector()
+    prepared = detector.prepare_scene(scene.points, colours=scene.colours, normals=scene.normals)
+    points, normals = _templates([part.name])[part.name]
+    template = detector.prepare_template(part.name, points, normals=normals)
+    found = detector.verify_pose(prepared, template, part.world_from_object)
+    assert found is not None and 0.4 <= found.seen < 0.45, found and found.seen
+    flipped = part.world_from_object @ np.diag([1.0, -1.0, -1.0, 1.0])  # half a turn about its x axis
+    assert detector.verify_pose(prepared, template, flipped) is None
