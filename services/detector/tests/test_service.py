@@ -101,6 +101,13 @@ def test_deal_balances_costs() -> None:
     assert deal(list(costs), ["y", "x"], costs) == deal(list(reversed(costs)), ["x", "y"], dict(costs))
     # Duplicates are dealt one by one; names without a cost count 1.
     assert deal(["a", "a", "e"], ["x", "y"], {"a": 2.0}) == {"x": ["a", "e"], "y": ["a"]}
+    # Dearest first leaves 3 + 2 + 2 against 3 + 2; a swap evens it out to 6 and 6.
+    costs = {"a": 3.0, "b": 3.0, "c": 2.0, "d": 2.0, "e": 2.0}
+    assert deal(list(costs), ["x", "y"], costs) == {"x": ["c", "d", "e"], "y": ["a", "b"]}
+    # Three instances: 5 + 3 + 3 | 5 + 3 | 4 + 4 after dealing; swaps even it out to 9 each.
+    costs = {"a": 5.0, "b": 5.0, "c": 4.0, "d": 4.0, "e": 3.0, "f": 3.0, "g": 3.0}
+    shares = deal(list(costs), ["x", "y", "z"], costs)
+    assert [sum(costs[n] for n in share) for share in shares.values()] == [9.0, 9.0, 9.0]
 
 
 def test_template_cost_grows_with_size_and_support() -> None:
