@@ -309,13 +309,13 @@ class Detector:
     def template_cost(self, points: np.ndarray) -> float:
         """Relative work of one template in a request (for sharing requests by cost, not count).
 
-        Measured on the twin's parts (8 templates, 0.5-3k working points, five single views,
-        CPU time): detecting one costs about ``DETECT_FIXED + M`` (``M`` its points at the
-        working voxel; the scene's descriptors apart: the refinements and verifications of a
-        few dozen poses are most of it, whatever the template's size) and preparing it about
+        Measured on the twin's parts (8 templates, 0.5-3k working points, five single views, CPU
+        time): detecting one costs about ``DETECT_FIXED + M`` (``M`` its points at the working
+        voxel; the scene's descriptors apart: the refinements and verifications of a few dozen
+        poses are most of it, whatever the template's size) and preparing it about
         ``PREPARE_FACTOR * M * (support / 2 cm)^2`` (a descriptor at every point, each over its
-        support's neighbours); both are counted, as a first request pays both. Within about 20% of
-        the measured times for 7 of the 8 parts. Cheap: one down-sampling, no normals.
+        support's neighbours); both are counted, as a first request pays both. Within about 20%
+        of the measured times for 7 of the 8 parts. Cheap: one down-sampling, no normals.
         """
         points = np.asarray(points, dtype=np.float64)
         if len(points) == 0:

@@ -16,6 +16,7 @@ from telepick.detector.bench import (
     unseen_scene,
     write_parts,
 )
+from telepick.detector.config import part_diameter
 from telepick.detector.scenes import unseen_parts
 from telepick.robot.assets import object_catalogue
 
@@ -88,8 +89,6 @@ def test_detect_finds_made_up_parts_in_a_scene_sampled_from_meshes(tmp_path: Pat
 def test_detect_finds_small_made_up_parts_at_the_requests_finer_voxel(tmp_path: Path) -> None:
     """Four made-up parts scaled to 5 cm across, sampled as above: the request works at 3 mm
     (DetectionConfig.for_parts), and finds each where it was put (at 4 mm the cam was found turned wrongly)."""
-    from telepick.detector.config import part_diameter
-
     parts = {name: (v * (0.05 / part_diameter(v)), t) for name, (v, t) in unseen_parts(33).items()}
     places = ((-0.1, -0.05), (0.08, -0.08), (0.0, 0.1), (0.1, 0.06))
     _found_where_put(parts, *_sampled_scene(parts, places, tmp_path, seed=33))
@@ -134,7 +133,7 @@ def _found_where_put(parts: dict, answer: dict, truth: dict[str, np.ndarray]) ->
         syms = symmetries(*parts[name])
         translation, _ = _errors(pose, _closest_symmetric(pose, truth[name], vertices, syms))
         assert translation < 0.003, (name, translation)
-        assert mssd(vertices, pose, truth[name], syms) < 0.1 * np.linalg.norm(np.ptp(vertices, axis=0)), name
+        assert mssd(vertices, pose, truth[name], syms) < 0.1 * part_diameter(vertices), name
 
 
 def _area(vertices: np.ndarray, triangles: np.ndarray) -> float:
