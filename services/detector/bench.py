@@ -26,6 +26,7 @@ an instance's own threads.
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import time
@@ -53,17 +54,25 @@ log = logging.getLogger("telepick.detector")
 
 
 def symmetries(vertices: np.ndarray, triangles: np.ndarray | None = None, *, tolerance: float = 0.015,
-               step_deg: float = 10.0) -> np.ndarray:
-    """Discrete symmetry set ``(S, 4, 4)`` of a model, by self-registration (identity first).
+               step_deg: float = 10.0, max_sym_disc_step: float = 0.01) -> np.ndarray:
+    """Symmetry set ``(S, 4, 4)`` of a model, by self-registration (identity first).
 
     Candidates are turns about each principal axis and each axis of the model's own frame
     (CAD frames are usually aligned with the symmetry axes; a few small features can tilt the
     principal axes off them) through the centroid, every ``step_deg``, alone and after a half
     turn about another of those axes; a candidate is a symmetry when 98% of the surface samples
-    it moves land within ``tolerance`` x the diameter of the surface (a continuous symmetry
-    comes out as its ``step_deg`` discretisation, as BOP does it). The surface is sampled
-    densely (its spacing well under the tolerance) and probed with other samples, so sampling
-    noise does not hide a symmetry.
+    it moves land within ``tolerance`` x the diameter of the surface. A symmetry off the grid
+    (an octagon's eighth turn) passes the test at the grid's turns beside it (40 and 50
+    degrees), so each one found is registered onto the surface (rotation only) and kept where
+    that lands: else a pose right to the degree is scored 5 degrees off. One snapped to the end
+    of its search range leads to one found already, and one that is no whole fraction (up to a
+    twelfth) of a turn is a near fit within the tolerance, not an element of the part's
+    symmetry group (a 6.6 degree turn of tless_obj_30): neither is kept. An axis every turn
+    about which passes is a continuous symmetry, discretised as BOP's toolkit does it
+    (``ceil(pi / max_sym_disc_step)`` turns: no surface point lies farther than
+    ``max_sym_disc_step`` x the diameter from a turn's; 1.1 degree steps at its 0.01). The
+    surface is sampled densely (its spacing well under the tolerance) and probed with other
+    samples, so sampling noise does not hide a symmetry.
     """
     from scipy.spatial import cKDTree
 
@@ -89,23 +98,41 @@ def symmetries(vertices: np.ndarray, triangles: np.ndarray | None = None, *, tol
         k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
         return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
 
-    turns = [about(a, np.radians(t)) for a in axes for t in np.arange(step_deg, 360, step_deg)]
-    flips = [about(a, np.pi) for a in axes]
-    candidates = turns + [r @ f for f in flips for r in turns] + flips
-    found = [np.eye(3)]
-
-    def known(rotation: np.ndarray) -> bool:  # within 3 degrees of one found
-        return any(np.trace(rotation.T @ f) > 1 + 2 * np.cos(np.radians(3)) for f in found)
-
-    for rotation in candidates:
-        if known(rotation):
-            continue
+    def symmetric(rotation: np.ndarray) -> bool:
         d, _ = tree.query(quick @ rotation.T, distance_upper_bound=4 * limit)
         if np.quantile(np.minimum(d, 1.0), 0.9) > 2 * limit:
-            continue
+            return False
         d, _ = tree.query(probe @ rotation.T, distance_upper_bound=2 * limit)
-        if np.quantile(np.minimum(d, 1.0), 0.98) < limit:
-            found.append(rotation)
+        return bool(np.quantile(np.minimum(d, 1.0), 0.98) < limit)
+
+    def spread(rotation: np.ndarray, samples: np.ndarray) -> float:
+        return float(tree.query(samples @ rotation.T)[0].mean())
+
+    def whole(rotation: np.ndarray) -> bool:  # j / m of a turn, m up to 12 (within a degree)
+        angle = np.arccos(np.clip((np.trace(rotation) - 1) / 2, -1, 1))
+        return any(abs(angle * m / (2 * np.pi) - round(angle * m / (2 * np.pi))) < m / 360 for m in range(1, 13))
+
+    steps = np.radians(np.arange(step_deg, 360, step_deg))
+    axis = next((a for a in axes if all(symmetric(about(a, t)) for t in steps)), None)
+    count = int(np.ceil(np.pi / max_sym_disc_step))
+    circle = [about(axis, 2 * np.pi * k / count) for k in range(count)] if axis is not None else [np.eye(3)]
+    found = list(circle)
+
+    def known(rotation: np.ndarray) -> bool:  # within 3 degrees of one found
+        return bool(np.any(np.einsum("ij,kij->k", rotation, np.asarray(found)) > 1 + 2 * np.cos(np.radians(3))))
+
+    reach = 0.6 * step_deg  # past half a step: a symmetry midway between two candidates is inside both ranges
+    coarse, fine = np.radians(np.arange(-reach, reach + 1e-9, 0.5)), np.radians(np.arange(-0.5, 0.51, 0.1))
+    for flip in [np.eye(3)] + [about(a, np.pi) for a in axes]:
+        for a, t in itertools.product(axes, steps):
+            if known(about(a, t) @ flip) or not symmetric(about(a, t) @ flip):
+                continue
+            # Where it fits best (at an end of the range, it leads to one found already).
+            best = int(np.argmin([spread(about(a, t + n) @ flip, quick) for n in coarse]))
+            angle = t + coarse[best] + min(fine, key=lambda n: spread(about(a, t + coarse[best] + n) @ flip, probe))
+            rotation = about(a, angle) @ flip
+            if 0 < best < len(coarse) - 1 and whole(rotation) and not known(rotation) and symmetric(rotation):
+                found += [turn @ rotation for turn in circle]  # a cylinder's flip comes with all its turns
     out = np.tile(np.eye(4), (len(found), 1, 1))
     for i, rotation in enumerate(found):
         out[i, :3, :3] = rotation
@@ -373,10 +400,12 @@ def run_bench(*, as_json: bool = False, scenes: int = 4, instances: int = 1, bas
 
 
 def _print_methods(summary: dict[str, dict]) -> None:
-    print(f"{'method/scenes':<26} {'recall':>7} {'precision':>9} {'t_err mm':>9} {'r_err deg':>9} {'s/scene':>8} {'points':>8}")
+    print(f"{'method/scenes':<26} {'recall':>7} {'precision':>9} {'t_err mm':>9} {'r_err deg':>9} {'r_median':>8} "
+          f"{'s/scene':>8} {'points':>8}")
     for key, s in summary.items():
         print(f"{key:<26} {s['recall']:>7.3f} {s['precision']:>9.3f} {s['translation_error_mm']:>9.2f} "
-              f"{s['rotation_error_deg']:>9.2f} {s['seconds_per_scene']:>8.2f} {s['mean_points']:>8.0f}")
+              f"{s['rotation_error_deg']:>9.2f} {s['rotation_error_median_deg']:>8.2f} {s['seconds_per_scene']:>8.2f} "
+              f"{s['mean_points']:>8.0f}")
 
 
 def _print_occlusion(occlusion: dict[str, dict]) -> None:
@@ -436,6 +465,7 @@ def _unseen(scenes: int, baseline: bool) -> dict:
         # As the CLI runs: its template cache is on by default, so only its first run on a
         # set of templates prepares them (timed both ways; the second run must find the same).
         cache = TemplateCache(Path(tmp) / "templates")
+        part_syms: dict[str, np.ndarray] = {}  # a seed's scenes of each kind hold the same parts
         for kind in ("view", "fused", "cluttered"):
             for seed in range(scenes):
                 scene, parts, files, answer = unseen_scene(kind, seed, tmp, cache=cache)
@@ -444,7 +474,10 @@ def _unseen(scenes: int, baseline: bool) -> dict:
                     log.warning("unseen %s %d: the cached templates found other poses than the prepared ones", kind, seed)
                 found = [(d["name"], np.asarray(d["pose"])) for d in answer["detections"]]
                 vertices = {name: v for name, (v, _) in parts.items()}
-                syms = {name: symmetries(v, t) for name, (v, t) in parts.items()}
+                for name, (v, t) in parts.items():
+                    if name not in part_syms:
+                        part_syms[name] = symmetries(v, t)
+                syms = {name: part_syms[name] for name in parts}
                 result = score(scene, found, vertices, syms)
                 _add(rows, f"ours/unseen_{kind}", result, answer["time_s"], len(scene.points), cached=again["time_s"])
                 scored.setdefault("ours", []).append(result)
@@ -478,6 +511,9 @@ def _summary(row: dict) -> dict:
         "precision": row["correct"] / max(row["detections"], 1),
         "translation_error_mm": float(errors[:, 0].mean() * 1000),
         "rotation_error_deg": float(errors[:, 1].mean()),
+        # A few near-symmetric parts turned by what the noise cannot tell apart carry the mean.
+        "translation_error_median_mm": float(np.median(errors[:, 0]) * 1000),
+        "rotation_error_median_deg": float(np.median(errors[:, 1])),
         "seconds_per_scene": float(np.mean(row["seconds"])),
         "mean_points": float(np.mean(row["points"])),
         "scenes": len(row["seconds"]),

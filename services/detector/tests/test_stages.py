@@ -144,6 +144,29 @@ def test_symmetries_find_a_half_turn_off_the_principal_axes() -> None:
     assert len(symmetries(*read_mesh(asset_path(catalogue["tless_obj_09"])))) == 1
 
 
+def test_symmetries_land_on_an_octagons_eighth_turns_and_discretise_a_cylinder_finely() -> None:
+    """The 10 degree grid passes an octagon's 40 and 50 degree turns, within tolerance of its
+    45 degree one: each is registered onto the surface, so the set is the octagon's 16 (its
+    eighth turns, and each after a flip) and a pose right to the degree is not scored 5 off. A
+    cylinder's turns come in BOP's 1.1 degree steps."""
+    from telepick.detector.bench import symmetries
+    from telepick.detector.scenes import _prism
+
+    def prism(sides: int) -> tuple[np.ndarray, np.ndarray]:
+        angles = np.arange(sides) * 2 * np.pi / sides
+        return _prism(0.03 * np.stack([np.cos(angles), np.sin(angles)], axis=1), np.zeros(2), 0.02)
+
+    octagon = symmetries(*prism(8))
+    assert len(octagon) == 16
+    upright = octagon[octagon[:, 2, 2] > 0.999]  # the turns about the prism's axis
+    angles = np.degrees(np.arctan2(upright[:, 1, 0], upright[:, 0, 0])) % 360
+    assert np.allclose(np.sort(angles), np.arange(0, 360, 45), atol=0.6), np.sort(angles)
+    cylinder = symmetries(*prism(120))
+    upright = cylinder[cylinder[:, 2, 2] > 0.999]
+    angles = np.sort(np.degrees(np.arctan2(upright[:, 1, 0], upright[:, 0, 0])) % 360)
+    assert len(cylinder) == 2 * len(upright) and np.diff(np.r_[angles, angles[0] + 360]).max() < 1.2
+
+
 def _table(rng: np.random.Generator, height: float = 0.0, step: float = 0.003) -> np.ndarray:
     """A 0.5 m square table top at ``height``, with 1 mm of depth noise."""
     g = np.arange(-0.25, 0.25, step)
