@@ -315,6 +315,11 @@ class DetectionConfig(_Section):
     cluster_refine_distances_m: list[float] = Field(
         default=[0.006, 0.003], min_length=1, description="Point-to-plane ICP (cluster onto template) stages"
     )
+    cluster_refine_noise_multiple: float = Field(
+        default=2.0, ge=0,
+        description="Single views: no stage of it pairs within less than this many times the support's measured "
+        "depth noise (0: the distances as they are; fused scans and bare clouds: not measured)",
+    )
     cluster_refine_points: int = Field(default=3000, ge=20, description="Cluster points the refinement uses")
     cluster_refine_early_points: int = Field(
         default=1000, ge=20, description="... of which its stages before the last use this many"

@@ -191,6 +191,7 @@ class PreparedScene:
     # reference_range_m: the median range of what stands on it.
     noise_exponent: float = 0.0
     reference_range_m: float = 0.0
+    noise_m: float = 0.0  # depth noise along the rays (1 sigma, robust, on the support); 0: not measured
     plane_area_m2: float = 0.0  # what the support plane's points cover (in plane_cell_m cells)
 
 
@@ -358,7 +359,7 @@ class Detector:
                     refine=c.viewpoint_refine, refine_sample=c.viewpoint_refine_sample,
                 )
             )  # fmt: skip
-        first, first_area, exponent = None, 0, 0.0
+        first, first_area, exponent, noise = None, 0, 0.0, 0.0
         if c.remove_plane and len(cloud) >= 3:
             # The table (or floor) holds no object and most of the points: leave it out.
             # Then parallel layers (a fused scan's drift, a mat) that spread over a good part of it.
@@ -437,6 +438,10 @@ class Detector:
             residual = sample @ first[:3] + first[3]
             on = np.abs(residual) <= c.plane_distance_m
             exponent = noise_exponent(sample[on], residual[on], seen_from)
+            if on.any():  # along the rays (the plane's normal sees it foreshortened), robust to parts' points
+                rays = sample[on] - seen_from
+                along = residual[on] * np.linalg.norm(rays, axis=1) / np.maximum(np.abs(rays @ first[:3]), 1e-9)
+                noise = 1.4826 * float(np.median(np.abs(along - np.median(along))))
         reference_range = 0.0
         if seen_from is not None and len(cloud):
             reference_range = float(np.median(np.linalg.norm(cloud.points - seen_from, axis=1)))
@@ -468,7 +473,7 @@ class Detector:
         return PreparedScene(
             cloud.points, normals_, cloud.colours, tree, keypoints, raw, oriented, len(harris),
             labels=labels, plane=plane, viewpoint=seen_from, rays=rays,
-            noise_exponent=exponent, reference_range_m=reference_range,
+            noise_exponent=exponent, reference_range_m=reference_range, noise_m=noise,
             plane_area_m2=first_area * c.plane_cell_m**2,
         )  # fmt: skip
 
@@ -1317,7 +1322,10 @@ class Detector:
         last = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.raw.points[members]))
         reg = o3d.pipelines.registration
         model_from_scene = np.linalg.inv(pose)
-        stages = c.cluster_refine_distances_m
+        # Its last stage pairs within a few sigma of the noise: tighter, it cuts the noise's tails
+        # off unevenly at a small part's edges, and turns the fit (2-8 degrees from the truth).
+        widest = c.cluster_refine_noise_multiple * scene.noise_m * self._noise_factor(scene, template, pose)
+        stages = [max(distance, widest) for distance in c.cluster_refine_distances_m]
         target = _once(scene.cache, ("o3d_template", template.name, id(template)), o3d_target) if thin_backs else None
         with open3d_threads(c.open3d_threads):
             for i, distance in enumerate(stages):

@@ -489,6 +489,28 @@ def test_noise_exponent_follows_how_the_support_noise_grows_with_range() -> None
     assert noise_exponent(points[:100], quadratic[:100], viewpoint) == 0.0  # too few to tell
 
 
+def test_a_single_views_depth_noise_is_measured_along_its_rays_on_the_support(box_world, ray_cast) -> None:
+    """A table with three boxes on it, 2 mm of noise along the rays: seen from 30 and from 65
+    degrees up (the table's normal sees 1.0 and 1.8 mm of it), the noise is 2 mm both times (the
+    segment ICP pairs within a multiple of it); the two merged, seen by no one sensor, have none."""
+    from telepick.detector.config import DetectionConfig
+    from telepick.detector.detector import Detector
+
+    boxes = [((0.6, 0.6, 0.02), (0.0, 0.0, -0.01))]
+    boxes += [((0.05, 0.04, 0.03), (x, y, 0.015)) for x, y in ((-0.06, 0.0), (0.05, 0.04), (0.02, -0.07))]
+    rng = np.random.default_rng(5)
+    detector = Detector(DetectionConfig(cluster_hypotheses=False))
+    views = []
+    for elevation, azimuth in ((30.0, 0.0), (65.0, np.pi)):
+        up, across = np.radians(elevation), 0.7 * np.cos(np.radians(elevation))
+        eye = np.array([across * np.cos(azimuth), across * np.sin(azimuth), 0.7 * np.sin(up)])
+        views.append(ray_cast(box_world(boxes), eye, fov_deg=55.0, noise=lambda t: rng.normal(0, 0.002, t.shape)))
+        scene = detector.prepare_scene(views[-1][0], viewpoint=eye)
+        assert abs(scene.noise_m - 0.002) < 0.0003, (elevation, scene.noise_m)
+    fused = detector.prepare_scene(np.vstack([p for p, _ in views]), normals=np.vstack([n for _, n in views]))
+    assert fused.viewpoint is None and fused.noise_m == 0.0
+
+
 def _seen_on_a_table(detector, mesh, pose: np.ndarray, azimuth: float, seed: int, box_world, ray_cast):  # noqa: ANN001, ANN202
     """A part (an Open3D mesh) posed on a 60 cm table, seen from 70 cm at ``azimuth`` and 46
     degrees up with 0.5 mm of noise along the rays: (eye, prepared scene, prepared template,
