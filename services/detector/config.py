@@ -317,8 +317,8 @@ class DetectionConfig(_Section):
     )
     cluster_refine_noise_multiple: float = Field(
         default=2.0, ge=0,
-        description="Single views: no stage of it pairs within less than this many times the support's measured "
-        "depth noise (0: the distances as they are; fused scans and bare clouds: not measured)",
+        description="Single views: no stage of it pairs within less than this many times the depth noise measured "
+        "on the support (0: the distances as they are; a fused scan, seen by no one sensor, has none measured)",
     )
     cluster_refine_points: int = Field(default=3000, ge=20, description="Cluster points the refinement uses")
     cluster_refine_early_points: int = Field(

@@ -1322,10 +1322,10 @@ class Detector:
         last = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.raw.points[members]))
         reg = o3d.pipelines.registration
         model_from_scene = np.linalg.inv(pose)
-        # Its last stage pairs within a few sigma of the noise: tighter, it cuts the noise's tails
-        # off unevenly at a small part's edges, and turns the fit (2-8 degrees from the truth).
-        widest = c.cluster_refine_noise_multiple * scene.noise_m * self._noise_factor(scene, template, pose)
-        stages = [max(distance, widest) for distance in c.cluster_refine_distances_m]
+        # No stage pairs within less than a few sigma of the noise: tighter, it cuts the noise's
+        # tails off unevenly at a small part's edges and turns the fit (from the truth: 2-8 deg).
+        floor = c.cluster_refine_noise_multiple * scene.noise_m * self._noise_factor(scene, template, pose)
+        stages = [max(distance, floor) for distance in c.cluster_refine_distances_m]
         target = _once(scene.cache, ("o3d_template", template.name, id(template)), o3d_target) if thin_backs else None
         with open3d_threads(c.open3d_threads):
             for i, distance in enumerate(stages):
