@@ -109,8 +109,8 @@ def symmetries(vertices: np.ndarray, triangles: np.ndarray | None = None, *, tol
         return float(tree.query(samples @ rotation.T)[0].mean())
 
     def whole(rotation: np.ndarray) -> bool:  # j / m of a turn, m up to 12 (within a degree)
-        angle = np.arccos(np.clip((np.trace(rotation) - 1) / 2, -1, 1))
-        return any(abs(angle * m / (2 * np.pi) - round(angle * m / (2 * np.pi))) < m / 360 for m in range(1, 13))
+        turns = rotation_angle_deg(rotation) / 360
+        return any(abs(turns * m - round(turns * m)) < m / 360 for m in range(1, 13))
 
     steps = np.radians(np.arange(step_deg, 360, step_deg))
     axis = next((a for a in axes if all(symmetric(about(a, t)) for t in steps)), None)
@@ -125,7 +125,8 @@ def symmetries(vertices: np.ndarray, triangles: np.ndarray | None = None, *, tol
     coarse, fine = np.radians(np.arange(-reach, reach + 1e-9, 0.5)), np.radians(np.arange(-0.5, 0.51, 0.1))
     for flip in [np.eye(3)] + [about(a, np.pi) for a in axes]:
         for a, t in itertools.product(axes, steps):
-            if known(about(a, t) @ flip) or not symmetric(about(a, t) @ flip):
+            candidate = about(a, t) @ flip
+            if known(candidate) or not symmetric(candidate):
                 continue
             # Where it fits best (at an end of the range, it leads to one found already).
             best = int(np.argmin([spread(about(a, t + n) @ flip, quick) for n in coarse]))

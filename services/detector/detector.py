@@ -441,7 +441,7 @@ class Detector:
             if on.any():  # along the rays (the plane's normal sees it foreshortened), robust to parts' points
                 rays = sample[on] - seen_from
                 along = residual[on] * np.linalg.norm(rays, axis=1) / np.maximum(np.abs(rays @ first[:3]), 1e-9)
-                noise = 1.4826 * float(np.median(np.abs(along - np.median(along))))
+                noise = robust_sigma(along)
         reference_range = 0.0
         if seen_from is not None and len(cloud):
             reference_range = float(np.median(np.linalg.norm(cloud.points - seen_from, axis=1)))
@@ -1491,11 +1491,17 @@ def scene_width(scene: PreparedScene, config: DetectionConfig) -> int:
     return 1344 if (scene.colours is not None and config.colour) else 352
 
 
+def robust_sigma(values: np.ndarray) -> float:
+    """A Gaussian's sigma from 1.4826 x the median absolute deviation: parts' points among a
+    plane's do not inflate it."""
+    return 1.4826 * float(np.median(np.abs(values - np.median(values))))
+
+
 def noise_exponent(points: np.ndarray, residuals: np.ndarray, viewpoint: np.ndarray, bins: int = 8) -> float:
     """The exponent ``k`` of ``noise ~ range**k``, fitted on a plane's points and residuals.
 
     The points are split by range into ``bins`` equal groups; each group's noise is a robust
-    sigma of its residuals (1.4826 x the median absolute deviation); ``k`` is the slope of log
+    sigma of its residuals (:func:`robust_sigma`); ``k`` is the slope of log
     sigma against log range, clipped to [0, 3] (0 when too few points or ranges to tell).
     """
     if len(points) < 50 * bins:
@@ -1504,7 +1510,7 @@ def noise_exponent(points: np.ndarray, residuals: np.ndarray, viewpoint: np.ndar
     order = np.argsort(ranges)
     groups = np.array_split(order, bins)
     r = np.array([np.median(ranges[g]) for g in groups])
-    sigma = np.array([1.4826 * np.median(np.abs(residuals[g] - np.median(residuals[g]))) for g in groups])
+    sigma = np.array([robust_sigma(residuals[g]) for g in groups])
     if r[-1] < 1.2 * r[0] or np.any(sigma <= 0):
         return 0.0
     slope = np.polyfit(np.log(r), np.log(sigma), 1)[0]
