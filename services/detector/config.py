@@ -253,10 +253,17 @@ class DetectionConfig(_Section):
     min_visible_fitness: float = Field(
         default=0.4, ge=0, le=1,
         description="Least share of the model points the sensor could see that are supported (the twin's stereo "
-        "matched 43 % of a true part's visible surface in a plain view)",
+        "matched 43 % of a true part's visible surface in a plain view; the lenient test also counts those met along "
+        "their rays)",
     )
     max_see_through: float = Field(
         default=0.12, ge=0, le=1, description="Most share of those where the sensor saw past the model's surface"
+    )
+    see_through_spread: float = Field(
+        default=2.0, ge=1,
+        description="The lenient view test (of a cluster that no fit passed) counts a point seen through only where every "
+        "ray within this x the angle passes behind the model (the outline's pixels have no depth: a part 12 cm long, "
+        "1 m off, refined from its truth looked 25 % seen through)",
     )
     min_seen_fitness: float = Field(
         default=0.04, ge=0, le=1, description="Least share of the whole model supported, with a view (min_fitness without)"

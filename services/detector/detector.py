@@ -215,6 +215,7 @@ class Found:
     seen: float = 0.0  # share of the model's points the sensor could see that are supported (fitness without a view)
     through: float = 0.0  # share of those points where the sensor saw past the model's surface
     viewed: bool = False  # judged by what one sensor saw (seen and through are the view's)
+    lenient: bool = False  # verified by the lenient view test (a cluster no fit passed): ranks after the others
     # Voxels (overlap_cell_m) of its support's points and of its posed model's surface: a worse
     # instance whose support lies on a better one's surface is that one's. (The support's
     # indices alone miss it: two poses on one noisy surface pick different scene points.)
@@ -513,9 +514,12 @@ class Detector:
         return self._threaded_candidates(scene, templates, workers)
 
     @_blas
-    def verify_pose(self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray) -> Found | None:
-        """The instance a refined pose makes (what :meth:`detect_template` reports for it)."""
-        return self._verify(scene, template, np.asarray(pose, dtype=np.float64))
+    def verify_pose(
+        self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray, *, lenient: bool = False
+    ) -> Found | None:
+        """The instance a refined pose makes (what :meth:`detect_template` reports for it);
+        ``lenient``: with the view test of a cluster that no fit passed (see :meth:`_verify`)."""
+        return self._verify(scene, template, np.asarray(pose, dtype=np.float64), lenient=lenient)
 
     @_blas
     def detect_template(
@@ -603,7 +607,7 @@ class Detector:
             for turn in [np.eye(4), *template.alternatives]:
                 turned = self._refine_on_segment(scene, template, instance.scene_from_model @ turn, cluster)
                 other = self._verify(scene, template, turned)
-                if other is not None and other.cluster == instance.cluster and self._choice(other) > self._choice(best):
+                if other is not None and other.cluster == instance.cluster and self._ranked(other) > self._ranked(best):
                     best = other
             out.append(best)
         return self.resolve(out)
@@ -776,25 +780,26 @@ class Detector:
                     near_best[from_sweep[0]] = True
                 good &= near_best
             poses = poses[good]
-            best: Found | None = None
             tries = _distinct(poses, c.cluster_refine, template.diameter_m * 0.05)
-            for pose in tries:
-                instance = self._verify(scene, template, self._refine_on_segment(scene, template, pose, segment))
-                if instance is not None and instance.cluster in segment.labels and (
-                    best is None or self._choice(instance) > self._choice(best)
-                ):
-                    best = instance
+            refined = [self._refine_on_segment(scene, template, pose, segment) for pose in tries]
+            best = self._best_on(segment, [self._verify(scene, template, pose) for pose in refined])
             if best is None and tries and scene.viewpoint is not None and share.max() >= c.thin_retry_share:
                 # The template explains the segment, yet no fit of it held: the best is fitted
-                # again without thin walls' back faces, onto which a seen front can settle.
-                refined = self._refine_on_segment(scene, template, tries[0], segment, thin_backs=False)
-                instance = self._verify(scene, template, refined)
-                if instance is not None and instance.cluster in segment.labels:
-                    best = instance
+                # again without thin walls' back faces, onto which a seen front can settle,
+                refined.append(self._refine_on_segment(scene, template, tries[0], segment, thin_backs=False))
+                best = self._best_on(segment, [self._verify(scene, template, refined[-1])])
+                if best is None:
+                    # and failing that the fits are judged as a thin or far part's view needs.
+                    best = self._best_on(segment, [self._verify(scene, template, pose, lenient=True) for pose in refined])
             if best is not None:
                 found.append(best)
                 covered[best.cluster] = max(covered.get(best.cluster, 0.0), best.coverage)
         return found
+
+    def _best_on(self, segment: Segment, instances: list[Found | None]) -> Found | None:
+        """The verified instance on the segment's clusters that explains its cluster best."""
+        held = [f for f in instances if f is not None and f.cluster in segment.labels]
+        return max(held, key=self._choice, default=None)
 
     def _packed_instances(self, scene: PreparedScene, template: PreparedTemplate, known: list[Found]) -> list[Found]:
         """The third generator, for parts that touch: on each cluster too large for the template,
@@ -904,6 +909,11 @@ class Detector:
             return self._merit(found)
         return self._merit(found) * found.explained * found.coverage**self.config.choice_coverage_power
 
+    def _ranked(self, found: Found) -> tuple[bool, float]:
+        """A cluster's explanations in order: any that passed the strict view test before one
+        that passed only the lenient test (see :meth:`_verify`), then by :meth:`_choice`."""
+        return not found.lenient, self._choice(found)
+
     def resolve(self, candidates: list[Found]) -> list[Found]:
         """Best first (by :meth:`_merit`); drop an instance whose scene support lies mostly (over
         ``max_overlap``) on a better one's posed surface (both counted in ``overlap_cell_m``
@@ -911,7 +921,8 @@ class Detector:
 
         A cluster of the scene that holds one object (see ``Found.cluster``) keeps only its
         best explanation (share of the template supported x share of the cluster explained),
-        whichever generator or template made it.
+        whichever generator or template made it (one of the lenient view test only where none
+        passed the strict one).
         """
         if self.config.cluster_hypotheses:
             best: dict[int, Found] = {}
@@ -919,7 +930,7 @@ class Detector:
             for candidate in candidates:
                 if candidate.cluster < 0:
                     rest.append(candidate)
-                elif candidate.cluster not in best or self._choice(candidate) > self._choice(best[candidate.cluster]):
+                elif candidate.cluster not in best or self._ranked(candidate) > self._ranked(best[candidate.cluster]):
                     best[candidate.cluster] = candidate
             candidates = rest + list(best.values())
         kept: list[Found] = []
@@ -1345,8 +1356,17 @@ class Detector:
             return self._refine(scene, template, pose)
         return refined
 
-    def _verify(self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray) -> Found | None:
-        """The instance if the refined pose is well supported and contradicts nothing."""
+    def _verify(
+        self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray, *, lenient: bool = False
+    ) -> Found | None:
+        """The instance if the refined pose is well supported and contradicts nothing.
+
+        ``lenient``: a single view's test as a thin or far part needs it: a visible model point
+        met along its ray counts as seen (its scene normals may be too noisy to agree), and one
+        seen through only a pixel or so past its outline does not count (see ``view_evidence``'s
+        ``through_spread``). The instance's ``seen`` stays the strict share, so that it ranks as
+        the others do.
+        """
         c = self.config
         if self._sinks(scene, template, pose):  # a few hull points: before the support's queries
             return None
@@ -1360,7 +1380,10 @@ class Detector:
         moved = transform_points(pose, template.points)
         evidence = None
         if scene.viewpoint is not None:
-            evidence = view_evidence(scene, moved, template.normals @ pose[:3, :3].T, 2 * inlier_m, c.voxel_m)
+            spread = c.see_through_spread if lenient else 1.0
+            evidence = view_evidence(
+                scene, moved, template.normals @ pose[:3, :3].T, 2 * inlier_m, c.voxel_m, through_spread=spread
+            )
         seen, through = fitness, 0.0
         if evidence is None:
             if fitness < c.min_fitness:
@@ -1370,11 +1393,13 @@ class Detector:
             # hides part of it: no fault of the pose), and where it saw past the model's surface.
             visible, past = evidence
             count = max(int(visible.sum()), 1)
-            seen = float(np.count_nonzero(supported & visible)) / count
+            seen = met = float(np.count_nonzero(supported & visible)) / count
+            if lenient:
+                met += float(np.count_nonzero(seen_on_rays(scene, moved, visible & ~supported, inlier_m, c.voxel_m))) / count
             through = float(past.sum()) / count
             if (
                 fitness < c.min_seen_fitness or visible.sum() < c.min_inliers
-                or seen < c.min_visible_fitness or through > c.max_see_through
+                or met < c.min_visible_fitness or through > c.max_see_through
             ):
                 return None
         rmse = float(np.sqrt(np.mean(distance[supported] ** 2)))
@@ -1421,6 +1446,7 @@ class Detector:
             seen,
             through,
             evidence is not None,
+            lenient and evidence is not None,
             voxel_keys(scene.points[support], c.overlap_cell_m),
             unique_ints(voxel_keys(moved, c.overlap_cell_m)),
         )
@@ -1653,18 +1679,21 @@ def _flat_parts(
 
 
 def view_evidence(
-    scene: PreparedScene, moved: np.ndarray, moved_normals: np.ndarray, margin_m: float, ray_m: float
+    scene: PreparedScene, moved: np.ndarray, moved_normals: np.ndarray, margin_m: float, ray_m: float,
+    *, through_spread: float = 1.0,
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """For posed model points seen from the scene's viewpoint: (visible, seen through), boolean.
 
     Visible: facing the sensor, and the scene has points along its ray, none of them in
     front of it by more than ``margin_m`` (so an occluder or the object's own other side does
     not hide it). Seen through: visible, and every scene point on its ray lies behind it by
-    more than ``margin_m``: the sensor saw past where the model's surface would be.
+    more than ``margin_m``: the sensor saw past where the model's surface would be. With
+    ``through_spread`` > 1, only if that holds of every ray within that many times the angle
+    as well; a point it fails for is neither (the stereo matcher leaves an object's outline
+    without depth, so a pose a pixel off there would look seen through).
     """
     if scene.viewpoint is None or scene.rays is None:
         return None
-    tree, ranges = scene.rays
     offsets = moved - scene.viewpoint
     distance = np.linalg.norm(offsets, axis=1)
     facing = np.einsum("ij,ij->i", moved_normals, -offsets) > 0.1 * distance
@@ -1673,14 +1702,40 @@ def view_evidence(
     if not facing.any():
         return visible, through
     at = np.flatnonzero(facing)
-    rays = offsets[at] / distance[at, None]
     angle = ray_m / float(np.median(distance[at]))
-    d, index = tree.query(rays, k=8, distance_upper_bound=angle, workers=1)
-    found = np.isfinite(d)
-    r = np.where(found, ranges[np.minimum(index, len(ranges) - 1)], np.nan)
-    any_found = found.any(axis=1)
-    nearest = np.where(found, r, np.inf).min(axis=1)
     mine = distance[at]
+    r = _ranges_on_rays(scene, offsets[at] / mine[:, None], angle, 8)
+    any_found = np.isfinite(r).any(axis=1)
+    nearest = r.min(axis=1)
     visible[at] = any_found & (nearest >= mine - margin_m)
     through[at] = any_found & (nearest > mine + margin_m)
+    if through_spread > 1 and through.any():
+        past = np.flatnonzero(through)
+        wide = _ranges_on_rays(scene, offsets[past] / distance[past, None], through_spread * angle, 32)
+        outline = (wide <= distance[past, None] + margin_m).any(axis=1)
+        through[past[outline]] = False
+        visible[past[outline]] = False
     return visible, through
+
+
+def seen_on_rays(scene: PreparedScene, moved: np.ndarray, visible: np.ndarray, tolerance_m: float, ray_m: float) -> np.ndarray:
+    """Which of the ``visible`` posed model points the sensor saw where the model puts them: a
+    scene ray within the angle ends within ``tolerance_m`` of the point. Along the rays, no
+    normals: a thin or far part's normals are too noisy to agree with the model's."""
+    out = np.zeros(len(moved), dtype=bool)
+    at = np.flatnonzero(visible)
+    if not len(at) or scene.viewpoint is None or scene.rays is None:
+        return out
+    offsets = moved[at] - scene.viewpoint
+    distance = np.linalg.norm(offsets, axis=1)
+    r = _ranges_on_rays(scene, offsets / distance[:, None], ray_m / float(np.median(distance)), 8)
+    out[at] = (np.abs(r - distance[:, None]) <= tolerance_m).any(axis=1)
+    return out
+
+
+def _ranges_on_rays(scene: PreparedScene, rays: np.ndarray, angle: float, count: int) -> np.ndarray:
+    """``(N, count)`` ranges of the scene points whose rays lie within ``angle`` of each unit
+    ray (inf where fewer do)."""
+    tree, ranges = scene.rays
+    d, index = tree.query(rays, k=count, distance_upper_bound=angle, workers=1)
+    return np.where(np.isfinite(d), ranges[np.minimum(index, len(ranges) - 1)], np.inf)

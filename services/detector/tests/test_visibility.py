@@ -118,3 +118,58 @@ def test_a_part_the_stereo_saw_in_patches_is_accepted_at_its_true_pose() -> None
     assert found is not None and 0.4 <= found.seen < 0.45, found and found.seen
     flipped = part.world_from_object @ np.diag([1.0, -1.0, -1.0, 1.0])  # half a turn about its x axis
     assert detector.verify_pose(prepared, template, flipped) is None
+
+
+
+def test_a_thin_part_and_a_far_one_pass_the_lenient_view_test_at_their_true_poses() -> None:
+    """A made-up tee (6 cm, a thin plate) and obj_23 a metre from the sensor: their scene
+    normals are too noisy to agree with the models' and the stereo leaves their outlines without
+    depth, which refused the tee's fits on its cluster (seen 0.33, seen through 0.15: an
+    outline a pixel off). The lenient test (met along the rays, a pixel's margin at the
+    outline) verifies both true poses but not the tee moved by 15 % of its size, and the tee
+    is detected on its cluster."""
+    import tempfile
+
+    from telepick.detector.bench import (
+        UNSEEN_SEED,
+        _templates,
+        bench_scene,
+        mssd,
+        symmetries,
+        write_parts,
+    )
+    from telepick.detector.config import DetectionConfig, part_diameter
+    from telepick.detector.detector import Detector
+    from telepick.detector.scenes import unseen_parts
+    from telepick.objectdb.files import load_model
+
+    parts = unseen_parts(UNSEEN_SEED + 2)
+    with tempfile.TemporaryDirectory() as folder:
+        models = {name: load_model(file) for name, file in write_parts(parts, folder).items()}
+    detector = Detector(DetectionConfig().for_parts(part_diameter(m.points) for m in models.values()))
+    scene = bench_scene("view", 2, meshes=parts)
+    prepared = detector.prepare_scene(scene.points, colours=scene.colours)  # as from a file: no normals
+    [tee] = [o for o in scene.objects if o.name.endswith("_tee")]
+    model = models[tee.name]
+    template = detector.prepare_template(tee.name, model.points, normals=model.normals)
+    found = detector.verify_pose(prepared, template, tee.world_from_object, lenient=True)
+    assert found is not None and found.through < 0.05, found and found.through
+    for axis in (0, 1):
+        moved = tee.world_from_object.copy()
+        moved[axis, 3] += 0.15 * template.diameter_m
+        assert detector.verify_pose(prepared, template, moved, lenient=True) is None, axis
+    vertices, triangles = parts[tee.name]
+    turns = symmetries(vertices, triangles)
+    errors = [mssd(vertices, f.scene_from_model, tee.world_from_object, turns) for f in detector.detect(prepared, [template])]
+    assert min(errors) < 0.1 * part_diameter(vertices), errors
+
+    scene = bench_scene("view", 4)
+    [far] = [o for o in scene.objects if o.name == "tless_obj_23"]
+    assert np.linalg.norm(far.world_from_object[:3, 3] - scene.cameras[0][:3, 3]) > 1.0
+    shipped = _templates(sorted({o.name for o in scene.objects}))
+    detector = Detector(DetectionConfig().for_parts(part_diameter(p) for p, _ in shipped.values()))
+    prepared = detector.prepare_scene(scene.points, colours=scene.colours, normals=scene.normals)
+    points, normals = shipped[far.name]
+    template = detector.prepare_template(far.name, points, normals=normals, describe=False)
+    found = detector.verify_pose(prepared, template, far.world_from_object, lenient=True)
+    assert found is not None and found.through < detector.config.max_see_through, found and found.through
