@@ -156,15 +156,18 @@ def test_symmetries_land_on_an_octagons_eighth_turns_and_discretise_a_cylinder_f
         angles = np.arange(sides) * 2 * np.pi / sides
         return _prism(0.03 * np.stack([np.cos(angles), np.sin(angles)], axis=1), np.zeros(2), 0.02)
 
+    def upright_angles(syms: np.ndarray) -> np.ndarray:
+        """The turns about the prism's axis, in degrees, sorted."""
+        upright = syms[syms[:, 2, 2] > 0.999]
+        return np.sort(np.degrees(np.arctan2(upright[:, 1, 0], upright[:, 0, 0])) % 360)
+
     octagon = symmetries(*prism(8))
     assert len(octagon) == 16
-    upright = octagon[octagon[:, 2, 2] > 0.999]  # the turns about the prism's axis
-    angles = np.degrees(np.arctan2(upright[:, 1, 0], upright[:, 0, 0])) % 360
-    assert np.allclose(np.sort(angles), np.arange(0, 360, 45), atol=0.6), np.sort(angles)
+    angles = upright_angles(octagon)
+    assert np.allclose(angles, np.arange(0, 360, 45), atol=0.6), angles
     cylinder = symmetries(*prism(120))
-    upright = cylinder[cylinder[:, 2, 2] > 0.999]
-    angles = np.sort(np.degrees(np.arctan2(upright[:, 1, 0], upright[:, 0, 0])) % 360)
-    assert len(cylinder) == 2 * len(upright) and np.diff(np.r_[angles, angles[0] + 360]).max() < 1.2
+    angles = upright_angles(cylinder)
+    assert len(cylinder) == 2 * len(angles) and np.diff(np.r_[angles, angles[0] + 360]).max() < 1.2
 
 
 def _table(rng: np.random.Generator, height: float = 0.0, step: float = 0.003) -> np.ndarray:
