@@ -352,10 +352,11 @@ class DetectionConfig(_Section):
         description="... facing away by more than this cosine (a viewpoint estimated from bare points is a few degrees off)",
     )
     thin_retry_share: float = Field(
-        default=0.9, ge=0, le=1,
+        default=0.8, ge=0, le=1,
         description="A cluster whose best batched ICP pose explains this share of it, but none of whose refined poses "
         "verifies, has that pose refined again leaving thin walls' back faces out (always doing so lost T-LESS "
-        "parts, whose shells are 20-57 % thin walls: a start turned wrongly loses its true front)",
+        "parts, whose shells are 20-57 % thin walls: a start turned wrongly loses its true front); at 3 mm of "
+        "noise the batched ICP's last 5 mm pairing leaves 10-15 % of a true fit's points unpaired",
     )
     cluster_refine_iterations: int = Field(default=20, ge=1, description="Iterations per stage")
     cluster_refine_max_shift: float = Field(

@@ -126,8 +126,8 @@ def test_a_thin_part_and_a_far_one_pass_the_lenient_view_test_at_their_true_pose
     normals are too noisy to agree with the models' and the stereo leaves their outlines without
     depth, which refused the tee's fits on its cluster (seen 0.33, seen through 0.15: an
     outline a pixel off). The lenient test (met along the rays, a pixel's margin at the
-    outline) verifies both true poses but not the tee moved by 15 % of its size, and the tee
-    is detected on its cluster."""
+    outline) verifies both true poses but not the tee moved by 15 % of its size, and both
+    parts are detected on their clusters."""
     import tempfile
 
     from telepick.detector.bench import (
@@ -142,6 +142,7 @@ def test_a_thin_part_and_a_far_one_pass_the_lenient_view_test_at_their_true_pose
     from telepick.detector.detector import Detector
     from telepick.detector.scenes import unseen_parts
     from telepick.objectdb.files import load_model
+    from telepick.robot.assets import asset_path, object_catalogue, read_mesh
 
     parts = unseen_parts(UNSEEN_SEED + 2)
     with tempfile.TemporaryDirectory() as folder:
@@ -170,6 +171,12 @@ def test_a_thin_part_and_a_far_one_pass_the_lenient_view_test_at_their_true_pose
     detector = Detector(DetectionConfig().for_parts(part_diameter(p) for p, _ in shipped.values()))
     prepared = detector.prepare_scene(scene.points, colours=scene.colours, normals=scene.normals)
     points, normals = shipped[far.name]
-    template = detector.prepare_template(far.name, points, normals=normals, describe=False)
+    template = detector.prepare_template(far.name, points, normals=normals)
     found = detector.verify_pose(prepared, template, far.world_from_object, lenient=True)
     assert found is not None and found.through < detector.config.max_see_through, found and found.through
+    # Its true fit pairs only 89 % of its cluster at the batched ICP's last 5 mm (the noise is
+    # 3 mm there): the lenient test is tried below 90 % too, and finds it.
+    vertices, triangles = read_mesh(asset_path(object_catalogue()[far.name]))
+    turns = symmetries(vertices, triangles)
+    errors = [mssd(vertices, f.scene_from_model, far.world_from_object, turns) for f in detector.detect(prepared, [template])]
+    assert errors and min(errors) < 0.1 * part_diameter(vertices), errors
