@@ -1298,8 +1298,9 @@ class Detector:
         *, thin_backs: bool = True,
     ) -> np.ndarray:
         """Point-to-plane ICP (Open3D's) of the segment's refinement-resolution points onto the
-        template (scene -> model: every segment point lies on the model, not the reverse);
-        ``thin_backs=False`` leaves out thin walls' back faces (:meth:`_pairable`)."""
+        template at that resolution too (scene -> model: every segment point lies on the model,
+        not the reverse); ``thin_backs=False`` pairs with the working points less thin walls'
+        back faces (:meth:`_pairable`)."""
         import open3d as o3d
 
         c = self.config
@@ -1324,10 +1325,16 @@ class Detector:
             members, c.cluster_refine_early_points, replace=False
         )  # fmt: skip
 
-        def o3d_target(side: np.ndarray | slice = slice(None)) -> Any:
-            target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(template.points[side]))
-            target.normals = o3d.utility.Vector3dVector(template.normals[side])
+        def o3d_target(points: np.ndarray, normals: np.ndarray) -> Any:
+            target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+            target.normals = o3d.utility.Vector3dVector(normals)
             return target
+
+        # Onto the template at the refinement voxel where it has one, as fine as the points that
+        # pair with it: at the working voxel (4 mm for the twin's parts) a point near an edge
+        # pairs with a sample whose plane may be the other face's (over seeds 0-15 of the bench's
+        # scenes: 413 parts found, against 408 at the working voxel).
+        whole = template.fine if template.fine is not None else Cloud(template.points, None, template.normals)
 
         early = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.raw.points[few]))
         last = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.raw.points[members]))
@@ -1337,12 +1344,15 @@ class Detector:
         # tails off unevenly at a small part's edges and turns the fit (from the truth: 2-8 deg).
         floor = c.cluster_refine_noise_multiple * scene.noise_m * self._noise_factor(scene, template, pose)
         stages = [max(distance, floor) for distance in c.cluster_refine_distances_m]
-        target = _once(scene.cache, ("o3d_template", template.name, id(template)), o3d_target) if thin_backs else None
+        target = _once(
+            scene.cache, ("o3d_template", template.name, id(template)), lambda: o3d_target(whole.points, whole.normals)
+        ) if thin_backs else None  # fmt: skip
         with open3d_threads(c.open3d_threads):
             for i, distance in enumerate(stages):
                 source = last if i == len(stages) - 1 else early
-                if not thin_backs:  # the side facing away moves with the pose
-                    target = o3d_target(self._pairable(scene, template, np.linalg.inv(model_from_scene), facing=False))
+                if not thin_backs:  # the side facing away moves with the pose (thin walls: working points)
+                    side = self._pairable(scene, template, np.linalg.inv(model_from_scene), facing=False)
+                    target = o3d_target(template.points[side], template.normals[side])
                 result = reg.registration_icp(
                     source, target, distance, model_from_scene, reg.TransformationEstimationPointToPlane(),
                     reg.ICPConvergenceCriteria(max_iteration=c.cluster_refine_iterations),

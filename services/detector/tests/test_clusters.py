@@ -416,3 +416,28 @@ def test_parts_that_touch_are_found_by_the_packed_generator(ray_cast: Callable) 
 
     assert len(found_where_they_lie(packed=False)) <= 1
     assert found_where_they_lie(packed=True) == set(shapes)
+
+
+def test_obj_30_keeps_its_turn_in_a_fused_scan() -> None:
+    """tless_obj_30 in fused scan 3 of the bench (nearly a body of revolution: the bench scores
+    its quarter turns as symmetries). Fitted onto the template at the 4 mm working voxel, its
+    cluster fit settled 45 degrees off (MSSD 0.25 d); onto the template at the refinement voxel,
+    as fine as the points that pair with it, it is found."""
+    from telepick.detector.bench import _templates, bench_scene, mssd, symmetries
+    from telepick.detector.config import DetectionConfig, part_diameter
+    from telepick.detector.detector import Detector
+    from telepick.robot.assets import asset_path, object_catalogue, read_mesh
+
+    scene = bench_scene("fused", 3)
+    [part] = [o for o in scene.objects if o.name == "tless_obj_30"]
+    shipped = _templates(sorted({o.name for o in scene.objects}))
+    detector = Detector(DetectionConfig().for_parts(part_diameter(p) for p, _ in shipped.values()))
+    templates = [detector.prepare_template(name, p, normals=q) for name, (p, q) in shipped.items()]
+    prepared = detector.prepare_scene(scene.points, colours=scene.colours, normals=scene.normals)
+    vertices, triangles = read_mesh(asset_path(object_catalogue()[part.name]))
+    turns = symmetries(vertices, triangles)
+    errors = [
+        mssd(vertices, f.scene_from_model, part.world_from_object, turns)
+        for f in detector.detect(prepared, templates) if f.name == part.name
+    ]
+    assert errors and min(errors) < 0.1 * part_diameter(vertices), errors
