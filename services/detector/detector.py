@@ -1205,6 +1205,12 @@ class Detector:
             lambda: cKDTree(template.fine.points) if template.fine is not None else template.tree,
         )  # fmt: skip
 
+    @staticmethod
+    def _fine(template: PreparedTemplate) -> Cloud:
+        """The template at the refinement voxel, with normals (its working points where it has
+        none): what the refinements pair with, as fine as the scene points they fit."""
+        return template.fine if template.fine is not None else Cloud(template.points, None, template.normals)
+
     def _refine(self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray) -> np.ndarray:
         """LM-ICP (fusion's, geometric) of the scene points inside the instance's enlarged box
         onto the template (scene -> model: every scene point of the instance lies on the model,
@@ -1215,7 +1221,7 @@ class Detector:
             return pose
 
         def make() -> list:
-            fine = template.fine if template.fine is not None else Cloud(template.points, None, template.normals)
+            fine = self._fine(template)
             # Every level built now (register builds them all anyway): its levels are filled
             # lazily, which two threads must not do at once.
             return list(self._icp.pyramid(fine))
@@ -1330,11 +1336,11 @@ class Detector:
             target.normals = o3d.utility.Vector3dVector(normals)
             return target
 
-        # Onto the template at the refinement voxel where it has one, as fine as the points that
-        # pair with it: at the working voxel (4 mm for the twin's parts) a point near an edge
-        # pairs with a sample whose plane may be the other face's (over seeds 0-15 of the bench's
-        # scenes: 413 parts found, against 408 at the working voxel).
-        whole = template.fine if template.fine is not None else Cloud(template.points, None, template.normals)
+        # Onto the template at the refinement voxel, as fine as the points that pair with it: at
+        # the working voxel (4 mm for the twin's parts) a point near an edge pairs with a sample
+        # whose plane may be the other face's (over seeds 0-15 of the bench's scenes: 413 parts
+        # found, against 408 at the working voxel).
+        whole = self._fine(template)
 
         early = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.raw.points[few]))
         last = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.raw.points[members]))
