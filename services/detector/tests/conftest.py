@@ -33,6 +33,23 @@ def box_surface() -> Callable[[np.ndarray, float], tuple[np.ndarray, np.ndarray]
     return _box_surface
 
 
+def _mssd_of_found(found: list, truth: np.ndarray, vertices: np.ndarray, triangles: np.ndarray,
+                   name: str | None = None) -> list[float]:
+    """The MSSD (bench's, over the part's symmetries) of each found instance (of ``name`` only,
+    when given) against the part's true pose."""
+    from telepick.detector.bench import mssd, symmetries
+
+    turns = symmetries(vertices, triangles)
+    return [mssd(vertices, f.scene_from_model, truth, turns) for f in found if name is None or f.name == name]
+
+
+@pytest.fixture
+def mssd_of_found() -> Callable[..., list[float]]:
+    """``mssd_of_found(found, truth, vertices, triangles, name=None)``: each instance's MSSD
+    against the true pose."""
+    return _mssd_of_found
+
+
 def _ray_cast(
     world: object,
     eye: np.ndarray,

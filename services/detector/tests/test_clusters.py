@@ -418,12 +418,12 @@ def test_parts_that_touch_are_found_by_the_packed_generator(ray_cast: Callable) 
     assert found_where_they_lie(packed=True) == set(shapes)
 
 
-def test_obj_30_keeps_its_turn_in_a_fused_scan() -> None:
+def test_obj_30_keeps_its_turn_in_a_fused_scan(mssd_of_found: Callable) -> None:
     """tless_obj_30 in fused scan 3 of the bench (nearly a body of revolution: the bench scores
     its quarter turns as symmetries). Fitted onto the template at the 4 mm working voxel, its
     cluster fit settled 45 degrees off (MSSD 0.25 d); onto the template at the refinement voxel,
     as fine as the points that pair with it, it is found."""
-    from telepick.detector.bench import _templates, bench_scene, mssd, symmetries
+    from telepick.detector.bench import _templates, bench_scene
     from telepick.detector.config import DetectionConfig, part_diameter
     from telepick.detector.detector import Detector
     from telepick.robot.assets import asset_path, object_catalogue, read_mesh
@@ -435,9 +435,5 @@ def test_obj_30_keeps_its_turn_in_a_fused_scan() -> None:
     templates = [detector.prepare_template(name, p, normals=q) for name, (p, q) in shipped.items()]
     prepared = detector.prepare_scene(scene.points, colours=scene.colours, normals=scene.normals)
     vertices, triangles = read_mesh(asset_path(object_catalogue()[part.name]))
-    turns = symmetries(vertices, triangles)
-    errors = [
-        mssd(vertices, f.scene_from_model, part.world_from_object, turns)
-        for f in detector.detect(prepared, templates) if f.name == part.name
-    ]
+    errors = mssd_of_found(detector.detect(prepared, templates), part.world_from_object, vertices, triangles, part.name)
     assert errors and min(errors) < 0.1 * part_diameter(vertices), errors

@@ -3,6 +3,8 @@ visible / seen-through evidence of a pose (against the twin's truth)."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 
@@ -120,8 +122,7 @@ def test_a_part_the_stereo_saw_in_patches_is_accepted_at_its_true_pose() -> None
     assert detector.verify_pose(prepared, template, flipped) is None
 
 
-
-def test_a_thin_part_and_a_far_one_pass_the_lenient_view_test_at_their_true_poses() -> None:
+def test_a_thin_part_and_a_far_one_pass_the_lenient_view_test_at_their_true_poses(mssd_of_found: Callable) -> None:
     """A made-up tee (6 cm, a thin plate) and obj_23 a metre from the sensor: their scene
     normals are too noisy to agree with the models' and the stereo leaves their outlines without
     depth, which refused the tee's fits on its cluster (seen 0.33, seen through 0.15: an
@@ -130,14 +131,7 @@ def test_a_thin_part_and_a_far_one_pass_the_lenient_view_test_at_their_true_pose
     parts are detected on their clusters."""
     import tempfile
 
-    from telepick.detector.bench import (
-        UNSEEN_SEED,
-        _templates,
-        bench_scene,
-        mssd,
-        symmetries,
-        write_parts,
-    )
+    from telepick.detector.bench import UNSEEN_SEED, _templates, bench_scene, write_parts
     from telepick.detector.config import DetectionConfig, part_diameter
     from telepick.detector.detector import Detector
     from telepick.detector.scenes import unseen_parts
@@ -160,8 +154,7 @@ def test_a_thin_part_and_a_far_one_pass_the_lenient_view_test_at_their_true_pose
         moved[axis, 3] += 0.15 * template.diameter_m
         assert detector.verify_pose(prepared, template, moved, lenient=True) is None, axis
     vertices, triangles = parts[tee.name]
-    turns = symmetries(vertices, triangles)
-    errors = [mssd(vertices, f.scene_from_model, tee.world_from_object, turns) for f in detector.detect(prepared, [template])]
+    errors = mssd_of_found(detector.detect(prepared, [template]), tee.world_from_object, vertices, triangles)
     assert min(errors) < 0.1 * part_diameter(vertices), errors
 
     scene = bench_scene("view", 4)
@@ -177,6 +170,5 @@ def test_a_thin_part_and_a_far_one_pass_the_lenient_view_test_at_their_true_pose
     # Its true fit pairs only 89 % of its cluster at the batched ICP's last 5 mm (the noise is
     # 3 mm there): the lenient test is tried below 90 % too, and finds it.
     vertices, triangles = read_mesh(asset_path(object_catalogue()[far.name]))
-    turns = symmetries(vertices, triangles)
-    errors = [mssd(vertices, f.scene_from_model, far.world_from_object, turns) for f in detector.detect(prepared, [template])]
+    errors = mssd_of_found(detector.detect(prepared, [template]), far.world_from_object, vertices, triangles)
     assert errors and min(errors) < 0.1 * part_diameter(vertices), errors
