@@ -276,6 +276,11 @@ def _templates(names: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     return out
 
 
+def _shipped_mesh(name: str) -> tuple[np.ndarray, np.ndarray]:
+    """A shipped part's mesh (vertices, triangles), as its template's file holds it."""
+    return read_mesh(asset_path(object_catalogue()[name]))
+
+
 SCALE_OUT_REPEATS = 3
 SCALE_OUT_WORKERS = 1  # threads per scale-out instance: one instance per core
 
@@ -302,7 +307,7 @@ def _detect_share(args: tuple) -> float:
     config = DetectionConfig(workers=SCALE_OUT_WORKERS).for_parts(part_diameter(p) for p, _ in templates.values())
     detector = Detector(config)
     scene = detector.prepare_scene(points, colours=colours, normals=normals)
-    prepared = [detector.prepare_template(n, *templates[n][:1], normals=templates[n][1]) for n in names]
+    prepared = [detector.prepare_template(n, *templates[n][:1], normals=templates[n][1], mesh=_shipped_mesh(n)) for n in names]
     detector.detect(scene, prepared)
     return time.process_time() - start
 
@@ -316,7 +321,7 @@ def run_bench(*, as_json: bool = False, scenes: int = 4, instances: int = 1, bas
     all_templates = _templates(sorted(catalogue))
     # The request's resolution from every shipped part (7-15 cm: voxel_m), so one preparation serves all scenes.
     detector = Detector(DetectionConfig().for_parts(part_diameter(p) for p, _ in all_templates.values()))
-    prepared_all = {n: detector.prepare_template(n, p, normals=q) for n, (p, q) in all_templates.items()}
+    prepared_all = {n: detector.prepare_template(n, p, normals=q, mesh=_shipped_mesh(n)) for n, (p, q) in all_templates.items()}
     scored: dict[str, list[dict]] = {}
     for kind in ("view", "fused", "cluttered"):
         for seed in range(scenes):

@@ -62,7 +62,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, metavar="FILE", help="write the JSON here (default: stdout)")
     p.add_argument("--scale", type=float, help="metres per file unit, for scene and templates (0.001: mm; default: millimetres when a template is over 5 units across, else metres)")
     p.add_argument("--viewpoint", type=float, nargs=3, metavar=("X", "Y", "Z"),
-                   help="where the scene was seen from (orients normals when the file has none)")
+                   help="where the scene was seen from (orients normals when the file has none; a single view's poses are then fitted along its rays)")
     p.add_argument("--threshold", type=float, help="squared descriptor distance for a correspondence (default 0.45)")
     p.add_argument("--config", type=Path, metavar="FILE", help="detector settings (YAML/JSON)")
     p.add_argument("--cache-dir", type=Path, metavar="DIR",

@@ -364,6 +364,26 @@ class DetectionConfig(_Section):
         description="A refinement moving the part's centre farther (x its diameter) slid along a face: the crop's LM-ICP refines it instead "
         "(a packed pose's fit onto the scene keeps its start)",
     )
+    # The fit along the sensor's rays (rayfit.py: single views, templates with a mesh).
+    ray_fit: bool = Field(
+        default=True,
+        description="Fit each instance of a template that has a mesh to a single view's depth along the sensor's rays, "
+        "as the last step, and keep the near-symmetric turn that fits it best (point-to-plane pairing is biased near "
+        "edges under a few mm of noise: from 5 deg off the truth it left small parts 3.2 deg off on average, the fit "
+        "along the rays 1.3); only where the sensor is known (not searched from bare points)",
+    )
+    ray_fit_kernels: list[float] = Field(
+        default=[5.0, 2.5], min_length=1, description="Its Tukey kernels, in sigmas of the depth noise, a stage each"
+    )
+    ray_fit_iterations: int = Field(default=20, ge=1, description="Levenberg-Marquardt steps per stage")
+    ray_fit_points: int = Field(default=1500, ge=20, description="Rays it casts per instance (a sample of its points)")
+    ray_fit_min_cos: float = Field(
+        default=0.15, ge=0, lt=1,
+        description="A ray meeting a face more obliquely steps the fit as if it met it at this cosine (its range moves as 1 / cos)",
+    )
+    ray_fit_max_turn_deg: float = Field(
+        default=15.0, gt=0, description="A fit turning the part farther left it (the pose before is kept)"
+    )
     # Packed hypotheses (a third generator: the template resting on the support where parts touch).
     packed_hypotheses: bool = Field(
         default=True,

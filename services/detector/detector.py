@@ -57,6 +57,7 @@ from telepick.fusion.preprocess import query_workers
 from telepick.fusion.register import ColouredICP, Scale
 from telepick.fusion.voxelize import voxel_keys
 from telepick.objectdb.segment import euclidean_clusters, fit_plane_ransac
+from telepick.transforms import rotation_angle_deg
 
 from .arrays import unique_ints, unique_sorted
 from .clusters import (
@@ -91,6 +92,7 @@ from .grouping import (
     normal_votes,
 )
 from .keypoints import harris3d
+from .rayfit import MeshRays, fit_along_rays, ray_cost
 from .surface import downsample, surface_normals
 from .threads import blas_threads, open3d_threads
 from .viewpoint import bare_viewpoint, plane_axes, single_viewpoint
@@ -168,6 +170,10 @@ class PreparedTemplate:
     fine: Cloud | None = field(default=None, repr=False)  # at the refinement voxel, with normals
     cache: dict = field(default_factory=dict, repr=False, compare=False)  # its ICP target pyramid
     alternatives: np.ndarray | None = field(default=None, repr=False)  # (S, 4, 4) near-symmetries
+    # The source mesh (template frame), when there is one: single views' poses are fitted to it
+    # along the sensor's rays (rayfit.py).
+    mesh_vertices: np.ndarray | None = field(default=None, repr=False)
+    mesh_triangles: np.ndarray | None = field(default=None, repr=False)
 
 
 @dataclass(frozen=True)
@@ -186,6 +192,9 @@ class PreparedScene:
     labels: np.ndarray | None = field(default=None, repr=False)  # Euclidean cluster of each point (-1: none)
     plane: np.ndarray | None = None  # the support plane (n, d), n towards the objects, when found
     viewpoint: np.ndarray | None = None  # the one sensor that saw it all (given or estimated), else None
+    # Searched from bare points (bare_viewpoint): a few, up to 15, degrees off as seen from the
+    # parts (the bench's made-up scenes): right for the view tests, too coarse to fit along its rays.
+    viewpoint_searched: bool = False
     rays: tuple | None = field(default=None, repr=False)  # (tree of unit rays, ranges) of all points from it
     # The support's noise grows as range**noise_exponent (fitted on its points, single views);
     # reference_range_m: the median range of what stands on it.
@@ -259,11 +268,14 @@ class Detector:
         normals: np.ndarray | None = None,
         colours: np.ndarray | None = None,
         describe: bool = True,
+        mesh: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> PreparedTemplate:
         """Keypoints, frames and descriptors of a template cloud (its own frame).
 
         ``describe=False`` skips keypoints and descriptors: enough to verify a pose (scale-out
-        re-checks its peers' instances that way), a fraction of the cost.
+        re-checks its peers' instances that way), a fraction of the cost. ``mesh``: the
+        template's source mesh (vertices, triangles) in the same frame, when it has one: a single
+        view's instances are then fitted to it along the sensor's rays.
         """
         c = self.config
         cloud = downsample(points, c.voxel_m, colours=colours, normals=normals)
@@ -306,6 +318,8 @@ class Detector:
             name, cloud.points, normals_, cloud.colours, cloud.points[keypoints], normals_[keypoints], frames,
             descriptors, centre, cloud.points.min(axis=0), cloud.points.max(axis=0), diameter, radius,
             frame_radius, tree, np.sort(sparse), rests, fine, alternatives=alternatives,
+            mesh_vertices=None if mesh is None else np.asarray(mesh[0], dtype=np.float32),
+            mesh_triangles=None if mesh is None else np.asarray(mesh[1], dtype=np.int32),
         )  # fmt: skip
 
     def template_cost(self, points: np.ndarray) -> float:
@@ -432,8 +446,10 @@ class Detector:
                     keep_raw |= flat(raw.points)
                 cloud, raw = cloud.select(keep), raw.select(keep_raw)
                 pool = np.ones(len(cloud), dtype=bool)
+        searched = False
         if c.visibility and seen_from is None and normals is None:
             seen_from = self._bare_viewpoint(everything, first)
+            searched = seen_from is not None and bool(np.any(seen_from))  # (the origin: a sensor's frame)
         if seen_from is not None and first is not None:  # on the sensor's own points: voxels average noise away
             sample = points[:: max(1, len(points) // 40000)]
             residual = sample @ first[:3] + first[3]
@@ -473,7 +489,7 @@ class Detector:
             rays = (cKDTree(offsets / np.maximum(ranges, 1e-9)[:, None]), ranges)
         return PreparedScene(
             cloud.points, normals_, cloud.colours, tree, keypoints, raw, oriented, len(harris),
-            labels=labels, plane=plane, viewpoint=seen_from, rays=rays,
+            labels=labels, plane=plane, viewpoint=seen_from, viewpoint_searched=searched, rays=rays,
             noise_exponent=exponent, reference_range_m=reference_range, noise_m=noise,
             plane_area_m2=first_area * c.plane_cell_m**2,
         )  # fmt: skip
@@ -588,28 +604,44 @@ class Detector:
     def _with_alternatives(self, scene: PreparedScene, template: PreparedTemplate, found: list[Found]) -> list[Found]:
         """One template's instances settled among themselves, each kept one replaced by the best
         of its near-symmetric turns (itself refined again among them: the turns are refined on
-        its cluster alone, and a pose from another fit is not weighed against them as it is)."""
+        its cluster alone, and a pose from another fit is not weighed against them as it is),
+        and, in a single view with a template mesh, fitted along the sensor's rays."""
         c = self.config
         kept = self.resolve(found)[: c.max_instances]
+        mesh = self._ray_mesh(scene, template)
         if template.alternatives is None or not len(template.alternatives):
-            return kept
+            return [self._fit_along_rays(scene, template, f) for f in kept]
         # Near-symmetric parts (a face flipped, a quarter turn) fit a noisy view almost as
         # well: each kept instance's turned poses are refined too and the best explanation stays.
         out = []
         for instance in kept:
-            best = instance
             if instance.cluster < 0 or instance.coverage < c.alternative_min_coverage:
-                out.append(best)  # not this template's cluster (or not one object's): no better twin
+                out.append(self._fit_along_rays(scene, template, instance))  # not one object's cluster: no better twin
                 continue
             # Refined on the instance's cluster alone: the box around a part in a packed scene
             # also holds its neighbours, which pull the turned pose off.
             cluster = self._segments(scene)[instance.cluster]  # the first segments are the clusters
+            turns = []
             for turn in [np.eye(4), *template.alternatives]:
                 turned = self._refine_on_segment(scene, template, instance.scene_from_model @ turn, cluster)
                 other = self._verify(scene, template, turned)
-                if other is not None and other.cluster == instance.cluster and self._ranked(other) > self._ranked(best):
-                    best = other
-            out.append(best)
+                if other is not None and other.cluster == instance.cluster:
+                    turns.append(other)
+            if mesh is None:
+                out.append(max([instance, *turns], key=self._ranked))
+                continue
+            # Each turn fitted along the sensor's rays, the one the depth image fits best stays:
+            # the rays through the cluster that miss a wrong turn, or meet it off their ranges,
+            # tell it from the part (seeds 0-15 of the bench's twin scenes, every turn fitted:
+            # 9 more parts found than by the choice above, support x share explained x tightness).
+            turns = turns or [instance]
+            poses = [self._fitted_pose(scene, template, mesh, f) for f in turns]
+            points = scene.raw.points[self._raw_members(scene, cluster)]
+            sigma = scene.noise_m * self._noise_factor(scene, template, instance.scene_from_model)
+            costs = [ray_cost(mesh, points, scene.viewpoint, sigma, pose) for pose in poses]
+            best = max(range(len(turns)), key=lambda i: (not turns[i].lenient, -costs[i]))
+            fitted = self._verify(scene, template, poses[best], lenient=turns[best].lenient)
+            out.append(fitted if fitted is not None else turns[best])
         return self.resolve(out)
 
     def _hough_coarse(
@@ -1299,6 +1331,66 @@ class Detector:
 
         return _once(template.cache, ("thin", facing), make)
 
+    def _raw_members(self, scene: PreparedScene, segment: Segment) -> np.ndarray:
+        """Indices of the scene's refinement-resolution points whose working point is the segment's."""
+
+        def raw_nearest() -> np.ndarray:
+            _, nearest = scene.tree.query(
+                scene.raw.points, distance_upper_bound=self.config.voxel_m, workers=query_workers(len(scene.raw.points))
+            )
+            return nearest  # len(scene.points): far from every working point
+
+        inside = np.zeros(len(scene.points) + 1, dtype=bool)
+        inside[segment.members] = True
+        return np.flatnonzero(inside[_once(scene.cache, "raw_nearest", raw_nearest)])
+
+    def _ray_mesh(self, scene: PreparedScene, template: PreparedTemplate) -> MeshRays | None:
+        """The template's mesh for casting rays, where its poses are fitted along the sensor's
+        rays: a single view whose sensor is known (not searched, see PreparedScene) and noise
+        measured, a template with a mesh. Built once per template."""
+        if not self.config.ray_fit or template.mesh_vertices is None or template.mesh_triangles is None:
+            return None
+        if scene.viewpoint is None or scene.viewpoint_searched or scene.noise_m <= 0:
+            return None
+        return _once(template.cache, "mesh_rays", lambda: MeshRays(template.mesh_vertices, template.mesh_triangles))
+
+    def _fit_along_rays(self, scene: PreparedScene, template: PreparedTemplate, found: Found) -> Found:
+        """``found`` with its pose fitted to a single view's depth along the sensor's rays
+        (rayfit.py) where the template has a mesh; kept as it is where the fitted pose is not
+        verified."""
+        mesh = self._ray_mesh(scene, template)
+        if mesh is None:
+            return found
+        pose = self._fitted_pose(scene, template, mesh, found)
+        if pose is found.scene_from_model:
+            return found
+        fitted = self._verify(scene, template, pose, lenient=found.lenient)
+        return fitted if fitted is not None else found
+
+    def _fitted_pose(self, scene: PreparedScene, template: PreparedTemplate, mesh: MeshRays, found: Found) -> np.ndarray:
+        """``found``'s pose fitted along the rays through its cluster's points (the crop's where
+        it has no cluster of its own); its own pose where the fit turns or moves it farther than
+        a refinement would (it left the part) or too few points are there."""
+        c = self.config
+        pose = found.scene_from_model
+        if found.cluster >= 0 and found.coverage >= c.alternative_min_coverage:  # its own cluster
+            members = self._raw_members(scene, self._segments(scene)[found.cluster])
+        else:  # the box around it (neighbours' rays miss the model or meet it beyond the kernel)
+            members = self._crop(scene, template, pose, scene.raw)
+        if len(members) < c.min_inliers:
+            return pose
+        if len(members) > c.ray_fit_points:  # a large part's pose is as well set by a sample
+            members = np.random.default_rng(0).choice(members, c.ray_fit_points, replace=False)
+        sigma = scene.noise_m * self._noise_factor(scene, template, pose)
+        fit = fit_along_rays(
+            mesh, scene.raw.points[members], scene.viewpoint, sigma, pose,
+            kernels=tuple(c.ray_fit_kernels), iterations=c.ray_fit_iterations, min_cos=c.ray_fit_min_cos,
+        )  # fmt: skip
+        turn = rotation_angle_deg(pose[:3, :3].T @ fit.pose[:3, :3])
+        if turn > c.ray_fit_max_turn_deg or _centre_shift(pose, fit.pose, template) > c.cluster_refine_max_shift * template.diameter_m:
+            return pose
+        return fit.pose
+
     def _refine_on_segment(
         self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray, segment: Segment,
         *, thin_backs: bool = True,
@@ -1310,16 +1402,7 @@ class Detector:
         import open3d as o3d
 
         c = self.config
-
-        def raw_nearest() -> np.ndarray:
-            _, nearest = scene.tree.query(
-                scene.raw.points, distance_upper_bound=c.voxel_m, workers=query_workers(len(scene.raw.points))
-            )
-            return nearest  # len(scene.points): far from every working point
-
-        inside = np.zeros(len(scene.points) + 1, dtype=bool)
-        inside[segment.members] = True
-        members = np.flatnonzero(inside[_once(scene.cache, "raw_nearest", raw_nearest)])
+        members = self._raw_members(scene, segment)
         if len(members) < 20:
             return pose
         rng = np.random.default_rng(segment.key)

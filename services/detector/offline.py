@@ -17,6 +17,7 @@ import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -25,6 +26,9 @@ from telepick.errors import InputError
 from .config import DetectionConfig, part_diameter
 from .detector import Detector, Found
 from .template_cache import TemplateCache
+
+if TYPE_CHECKING:
+    from telepick.objectdb.files import LoadedModel
 
 __all__ = ["detect_files", "detections_json", "file_scale", "read_scene"]
 
@@ -120,7 +124,7 @@ def detect_files(
     with ThreadPoolExecutor(max(1, detector.config.workers)) as pool:
         scene_job = pool.submit(detector.prepare_scene, points, colours=colours, normals=normals, viewpoint=viewpoint)
         jobs = [
-            pool.submit(prepare, name, m.points * scale, normals=m.normals, colours=m.colours)
+            pool.submit(prepare, name, m.points * scale, normals=m.normals, colours=m.colours, mesh=_mesh(m, scale))
             for name, m in models
         ]
         prepared = [job.result() for job in jobs]
@@ -133,3 +137,10 @@ def detect_files(
             pose[:3, 3] /= scale
             found[i] = dataclasses.replace(f, scene_from_model=pose, rmse_m=f.rmse_m / scale)
     return detections_json(found, elapsed)
+
+
+def _mesh(model: LoadedModel, scale: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """A template file's mesh (vertices scaled as its points), None for a cloud."""
+    if model.mesh_vertices is None or model.mesh_triangles is None:
+        return None
+    return model.mesh_vertices * scale, model.mesh_triangles

@@ -324,4 +324,5 @@ def _prepare(detector: Detector, template: ObjectTemplate, describe: bool = True
         normals=None if template.normals is None else np.asarray(template.normals, dtype=np.float64),
         colours=template.colours,
         describe=describe,
+        mesh=None if template.mesh_vertices is None else (template.mesh_vertices, template.mesh_triangles),
     )

@@ -76,11 +76,12 @@ class TemplateCache:
         points: np.ndarray,
         normals: np.ndarray | None = None,
         colours: np.ndarray | None = None,
+        mesh: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> str:
         """The entry's name: a digest of the inputs, the settings and the code."""
         digest = hashlib.sha256(_code_digest())
         digest.update(config.model_dump_json().encode())
-        for part in (points, normals, colours):
+        for part in (points, normals, colours, *(mesh or (None, None))):
             if part is None:
                 digest.update(b"none")
                 continue
@@ -97,18 +98,19 @@ class TemplateCache:
         *,
         normals: np.ndarray | None = None,
         colours: np.ndarray | None = None,
+        mesh: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> PreparedTemplate:
         """``detector.prepare_template(name, points, ...)``, read from the cache when it holds
         it, else prepared and stored (a cache that cannot be read or written is logged and
         passed by: the preparation is only slower)."""
-        path = self.directory / f"{self.key(detector.config, points, normals, colours)}.npz"
+        path = self.directory / f"{self.key(detector.config, points, normals, colours, mesh)}.npz"
         try:
             return _read(path, name)
         except (FileNotFoundError, NotADirectoryError):
             pass  # not prepared yet
         except Exception as error:  # a truncated or foreign file: prepared again below
             log.warning("template cache entry %s unreadable (%s): preparing %s again", path, error, name)
-        prepared = detector.prepare_template(name, points, normals=normals, colours=colours)
+        prepared = detector.prepare_template(name, points, normals=normals, colours=colours, mesh=mesh)
         try:
             _write(path, prepared)
         except OSError as error:

@@ -55,6 +55,21 @@ def test_a_stored_template_reads_back_as_prepared(tmp_path: Path, box_surface: B
     assert again.fine is not None and again.rests is not None and again.colours is not None
 
 
+def test_a_template_with_its_mesh_reads_back_with_it(tmp_path: Path, box_surface: BoxSurface) -> None:
+    points, normals = box_surface(np.array([0.06, 0.04, 0.03]), 0.003)
+    vertices = np.array([[x, y, z] for x in (-0.03, 0.03) for y in (-0.02, 0.02) for z in (-0.015, 0.015)])
+    triangles = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                          [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])  # fmt: skip
+    detector, cache = Detector(), TemplateCache(tmp_path)
+    first = cache.prepare(detector, "box", points, normals=normals, mesh=(vertices, triangles))
+    again = cache.prepare(detector, "box", points, normals=normals, mesh=(vertices, triangles))
+    _assert_same(first, again)
+    assert again.mesh_vertices is not None and np.allclose(again.mesh_vertices, vertices)
+    assert np.array_equal(again.mesh_triangles, triangles)
+    bare = cache.prepare(detector, "box", points, normals=normals)  # another entry: no mesh
+    assert bare.mesh_vertices is None and len(list(tmp_path.glob("*.npz"))) == 2
+
+
 def test_the_key_follows_the_points_normals_colours_and_settings(tmp_path: Path, box_surface: BoxSurface) -> None:
     points, normals = box_surface(np.array([0.06, 0.04, 0.03]), 0.003)
     cache = TemplateCache(tmp_path)

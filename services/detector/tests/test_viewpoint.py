@@ -135,3 +135,7 @@ def test_a_scene_of_bare_points_is_prepared_as_seen_from_its_sensor(ray_cast: Ca
     assert 0.5 < np.linalg.norm(scene.viewpoint - centre) / np.linalg.norm(eye - centre) < 2.0
     facing = np.einsum("ij,ij->i", scene.normals, scene.viewpoint - scene.points)
     assert np.mean(facing > 0) > 0.97
+    # Searched, so only good to degrees: no fit along its rays (Detector._fit_along_rays).
+    assert scene.viewpoint_searched
+    assert not Detector().prepare_scene(points, viewpoint=eye).viewpoint_searched
+    assert not Detector().prepare_scene(points - eye).viewpoint_searched  # in the sensor's frame: the origin
