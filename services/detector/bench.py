@@ -26,6 +26,7 @@ an instance's own threads.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import json
 import logging
@@ -35,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from telepick.objectdb.files import load_model
+from telepick.objectdb.files import LoadedModel, load_model
 from telepick.robot.assets import asset_path, object_catalogue, read_mesh
 from telepick.transforms import rotation_angle_deg
 
@@ -267,18 +268,20 @@ def baseline_detect(scene: TwinScene, templates: dict[str, tuple[np.ndarray, np.
     return found
 
 
+@functools.cache
+def _shipped_model(name: str) -> LoadedModel:
+    """A shipped part's template file, read once per process (its points and its mesh)."""
+    return load_model(asset_path(object_catalogue()[name]))
+
+
 def _templates(names: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    catalogue = object_catalogue()
-    out = {}
-    for name in names:
-        model = load_model(asset_path(catalogue[name]))
-        out[name] = (model.points, model.normals)
-    return out
+    return {name: (_shipped_model(name).points, _shipped_model(name).normals) for name in names}
 
 
 def _shipped_mesh(name: str) -> tuple[np.ndarray, np.ndarray]:
     """A shipped part's mesh (vertices, triangles), as its template's file holds it."""
-    return read_mesh(asset_path(object_catalogue()[name]))
+    model = _shipped_model(name)
+    return model.mesh_vertices, model.mesh_triangles
 
 
 SCALE_OUT_REPEATS = 3

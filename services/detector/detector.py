@@ -608,9 +608,9 @@ class Detector:
         and, in a single view with a template mesh, fitted along the sensor's rays."""
         c = self.config
         kept = self.resolve(found)[: c.max_instances]
-        mesh = self._ray_mesh(scene, template)
         if template.alternatives is None or not len(template.alternatives):
             return [self._fit_along_rays(scene, template, f) for f in kept]
+        mesh = self._ray_mesh(scene, template)
         # Near-symmetric parts (a face flipped, a quarter turn) fit a noisy view almost as
         # well: each kept instance's turned poses are refined too and the best explanation stays.
         out = []
@@ -1362,7 +1362,7 @@ class Detector:
         if mesh is None:
             return found
         pose = self._fitted_pose(scene, template, mesh, found)
-        if pose is found.scene_from_model:
+        if pose is found.scene_from_model:  # not fitted: nothing to verify again
             return found
         fitted = self._verify(scene, template, pose, lenient=found.lenient)
         return fitted if fitted is not None else found

@@ -49,9 +49,7 @@ class MeshRays:
         rays[:, :3] = origin
         rays[:, 3:] = directions
         hits = self._scene.cast_rays(o3d.core.Tensor(rays))
-        return hits["t_hit"].numpy().astype(np.float64), hits["primitive_normals"].numpy().astype(
-            np.float64
-        )
+        return hits["t_hit"].numpy().astype(np.float64), hits["primitive_normals"].numpy().astype(np.float64)
 
 
 @dataclass(frozen=True)
