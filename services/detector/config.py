@@ -424,6 +424,13 @@ class DetectionConfig(_Section):
         description="Single views: refine the normals' estimate of the sensor to the position that sees one depth layer",
     )
     viewpoint_refine_sample: int = Field(default=6000, ge=0, description="Points the refinement uses (0: all)")
+    viewpoint_lattice: bool = Field(
+        default=True,
+        description="Single views: fit the sensor's pinhole to the pixel grid its points lie on (a depth image's "
+        "back-projection), from the estimate of the cues above; where it fits, the position is exact and the parts "
+        "are fitted along its rays",
+    )
+    viewpoint_lattice_pairs: int = Field(default=10000, ge=100, description="Neighbour pairs the pinhole fit uses")
 
     def for_parts(self, diameters_m: Iterable[float]) -> DetectionConfig:
         """These settings for a request whose templates are this large across: ``voxel_m`` made

@@ -95,7 +95,7 @@ from .keypoints import harris3d
 from .rayfit import MeshRays, fit_along_rays, ray_cost
 from .surface import downsample, surface_normals
 from .threads import blas_threads, open3d_threads
-from .viewpoint import bare_viewpoint, plane_axes, single_viewpoint
+from .viewpoint import bare_viewpoint, lattice_viewpoint, plane_axes, single_viewpoint
 
 __all__ = ["Detector", "Found", "PreparedScene", "PreparedTemplate", "grid_subsample"]
 
@@ -192,8 +192,9 @@ class PreparedScene:
     labels: np.ndarray | None = field(default=None, repr=False)  # Euclidean cluster of each point (-1: none)
     plane: np.ndarray | None = None  # the support plane (n, d), n towards the objects, when found
     viewpoint: np.ndarray | None = None  # the one sensor that saw it all (given or estimated), else None
-    # Searched from bare points (bare_viewpoint): a few, up to 15, degrees off as seen from the
-    # parts (the bench's made-up scenes): right for the view tests, too coarse to fit along its rays.
+    # Searched from bare points (bare_viewpoint) and not made exact on a depth image's pixel grid
+    # (lattice_viewpoint): a few, up to 20, degrees off as seen from the parts: right for the view
+    # tests, too coarse to fit along its rays.
     viewpoint_searched: bool = False
     rays: tuple | None = field(default=None, repr=False)  # (tree of unit rays, ranges) of all points from it
     # The support's noise grows as range**noise_exponent (fitted on its points, single views);
@@ -450,6 +451,11 @@ class Detector:
         if c.visibility and seen_from is None and normals is None:
             seen_from = self._bare_viewpoint(everything, first)
             searched = seen_from is not None and bool(np.any(seen_from))  # (the origin: a sensor's frame)
+        if c.viewpoint_lattice and viewpoint is None and seen_from is not None and np.any(seen_from):
+            # A depth image's points (not the voxels': averaging moves them off their rays).
+            exact = lattice_viewpoint(points, seen_from, pairs=c.viewpoint_lattice_pairs)
+            if exact is not None:
+                seen_from, searched = exact, False
         if seen_from is not None and first is not None:  # on the sensor's own points: voxels average noise away
             sample = points[:: max(1, len(points) // 40000)]
             residual = sample @ first[:3] + first[3]

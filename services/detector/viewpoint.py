@@ -16,17 +16,27 @@ Three cues, cheapest first:
 Bare points (no normals in the file) have normals of unknown sign: :func:`bare_viewpoint` turns
 them towards each candidate position and searches the same conflicts over the half space above
 the support plane.
+
+These cues land within a few, up to 20, degrees as seen from the parts. A depth image
+back-projected (a depth camera's cloud, before any resampling) holds the exact answer:
+each point lies on its pixel's ray, and from the sensor's centre any two points are a whole
+number of pixels apart. :func:`lattice_viewpoint` fits the pinhole to that from such an
+estimate, to a fraction of a millimetre.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 
 from .config import DetectionConfig
 
-__all__ = ["bare_viewpoint", "camera_frame_viewpoint", "lp_viewpoint", "plane_axes", "single_viewpoint", "view_conflicts"]
+__all__ = [
+    "LatticeFit", "bare_viewpoint", "camera_frame_viewpoint", "fit_lattice", "lattice_viewpoint", "lp_viewpoint", "plane_axes", "single_viewpoint",
+    "view_conflicts",
+]  # fmt: skip
 
 _DEFAULTS = DetectionConfig.model_fields
 # Conflicts (per point) below which the start sees one depth layer and is kept unsearched: the
@@ -294,3 +304,100 @@ def single_viewpoint(
         pick = np.random.default_rng(1).choice(len(points), refine_sample, replace=False)
         points, normals = points[pick], normals[pick]
     return refine_viewpoint(points, normals, start)
+
+
+# A fitted pinhole explains a depth image's points when the mean cos(2 pi offset) of its pairs'
+# pixel offsets is at least this (1: all whole pixels, 0: by chance), and the fit's spread (the
+# centre's standard error from the residuals) at most ``_LATTICE_SPREAD_M``. The bench's views
+# score 0.95-1.0 and 0.0-0.8 mm, and are found to 0.1 mm; down-sampled to 2-3 mm or moved 0.1 mm
+# sideways, 0.4-0.9 and 1.5-2.6 mm, found to 0.1-7 mm; voxels over a pixel's footprint and
+# points moved 0.2 mm sideways spread 3-40 mm (up to 3 cm off); fused scans score 0.02-0.1.
+_LATTICE_COHERENCE = 0.3
+_LATTICE_SPREAD_M = 0.0025
+
+
+class LatticeFit(NamedTuple):
+    """A pinhole fitted to a cloud's pixel grid (:func:`fit_lattice`)."""
+
+    centre: np.ndarray
+    coherence: float  # mean cos(2 pi offset) over the pairs' pixel offsets: 1 on whole pixels
+    spread_m: float  # the centre's standard error, from the residuals
+
+
+def _pixel_offsets(x: np.ndarray, first: np.ndarray, second: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """Pixel offsets (u, v) from ``first`` to ``second`` points seen by the pinhole ``x``: its
+    centre, a turn (rotation vector) of the camera frame ``start`` and the log focal lengths."""
+    from scipy.spatial.transform import Rotation
+
+    camera_from_world = Rotation.from_rotvec(x[3:6]).as_matrix() @ start
+    focal = np.exp(x[6:8])
+    a, b = (first - x[:3]) @ camera_from_world.T, (second - x[:3]) @ camera_from_world.T
+    return focal * (b[:, :2] / b[:, 2:] - a[:, :2] / a[:, 2:])
+
+
+def lattice_viewpoint(
+    points: np.ndarray, start: np.ndarray, *, pairs: int = 10000, seed: int = 0
+) -> np.ndarray | None:
+    """The centre of the depth camera whose image the points are, from an estimate ``start``
+    (within about 20 degrees), or None where the points lie on no pixel grid seen from near it.
+
+    Neighbouring points are a whole number of pixels apart as the camera sees them, whatever
+    their depths: the pinhole (centre, orientation, focal lengths; the principal point drops out
+    of offsets) is fitted by Levenberg-Marquardt to ``sin(pi * offset)`` of up to ``pairs``
+    pairs of nearest neighbours in space (:func:`fit_lattice`). Accepted where the offsets end
+    up near whole pixels and the centre is tight (``_LATTICE_COHERENCE``, ``_LATTICE_SPREAD_M``):
+    depth noise moves points along their rays only, so the answer is exact (a cloud
+    down-sampled coarsely, noisy sideways or merged from several views is not one depth image:
+    None).
+    """
+    fit = fit_lattice(points, start, pairs=pairs, seed=seed)
+    if fit is None or fit.coherence < _LATTICE_COHERENCE or not fit.spread_m <= _LATTICE_SPREAD_M:
+        return None
+    return fit.centre
+
+
+def fit_lattice(points: np.ndarray, start: np.ndarray, *, pairs: int = 10000, seed: int = 0) -> LatticeFit | None:
+    """The pinhole fitted as :func:`lattice_viewpoint` does, or None (too few points, no start).
+    The camera starts looking from ``start`` at the points' centroid, its roll and focal lengths
+    read off the pairs' offsets."""
+    from scipy.optimize import least_squares
+    from scipy.spatial import cKDTree
+
+    points = np.asarray(points, dtype=np.float64)
+    start = np.asarray(start, dtype=np.float64)
+    if len(points) < 50 or start.shape != (3,) or not np.all(np.isfinite(start)):
+        return None
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(points), min(len(points), pairs // 2), replace=False)
+    _, near = cKDTree(points).query(points[pick], k=3)
+    first, second = points[np.r_[pick, pick]], points[np.r_[near[:, 1], near[:, 2]]]
+    axis = points.mean(axis=0) - start
+    if np.linalg.norm(axis) < 1e-6:
+        return None
+    axis /= np.linalg.norm(axis)
+    camera = np.array([*plane_axes(axis), axis])
+    # Roll: the nearest neighbours' steps lie along the pixel rows and columns.
+    nearest = first[: len(pick)], second[: len(pick)]
+    steps = _pixel_offsets(np.r_[start, np.zeros(5)], *nearest, camera)
+    roll = np.angle(np.mean(np.exp(4j * np.arctan2(steps[:, 1], steps[:, 0])))) / 4
+    steps = np.abs(_pixel_offsets(np.r_[start, 0.0, 0.0, roll, 0.0, 0.0], *nearest, camera))
+    across = steps[:, 0] > steps[:, 1]
+    if across.all() or not across.any():
+        return None
+    with np.errstate(all="ignore"):
+        x0 = np.r_[start, 0.0, 0.0, roll, -np.log([np.median(steps[across, 0]), np.median(steps[~across, 1])])]
+
+        def residuals(x: np.ndarray) -> np.ndarray:
+            return np.sin(np.pi * _pixel_offsets(x, first, second, camera)).reshape(-1)
+
+        if not np.all(np.isfinite(residuals(x0))):
+            return None  # points behind the start, or on one another
+        fit = least_squares(residuals, x0, method="lm", xtol=1e-12, ftol=1e-12, max_nfev=400)
+        offsets = _pixel_offsets(fit.x, first, second, camera)
+        coherence = float(np.nan_to_num(np.cos(2 * np.pi * offsets)).mean())
+        variance = float(fit.fun @ fit.fun) / max(len(fit.fun) - len(fit.x), 1)
+        normal = fit.jac.T @ fit.jac
+    if np.linalg.matrix_rank(normal) < len(fit.x):
+        return LatticeFit(fit.x[:3].copy(), coherence, np.inf)
+    spread = float(np.sqrt(variance * np.trace(np.linalg.inv(normal)[:3, :3])))
+    return LatticeFit(fit.x[:3].copy(), coherence, spread)

@@ -62,6 +62,23 @@ def test_detect_finds_made_up_parts_in_a_view_from_files(tmp_path: Path) -> None
         assert translation < 0.003, (name, translation)
 
 
+def test_detect_fits_made_up_parts_along_the_rays_of_the_files_pixel_grid(tmp_path: Path) -> None:
+    """View 3 as a PLY of bare points: its sensor, searched from them, is made exact on the
+    depth image's pixel grid (viewpoint.lattice_viewpoint), so the parts are fitted along its
+    rays. Both brackets were lost before, one turned half round (MSSD 0.84 of its diameter),
+    one just off (0.104); now all six parts are found, no more."""
+    from telepick.detector.detector import Detector
+
+    scene, parts, _, answer = unseen_scene("view", 3, tmp_path)
+    prepared = Detector().prepare_scene(scene.points, colours=scene.colours)
+    assert not prepared.viewpoint_searched
+    assert np.linalg.norm(prepared.viewpoint - scene.cameras[0][:3, 3]) < 1e-3
+    found = [(d["name"], np.asarray(d["pose"])) for d in answer["detections"]]
+    syms = {name: symmetries(v, t) for name, (v, t) in parts.items()}
+    result = score(scene, found, {n: v for n, (v, _) in parts.items()}, syms)
+    assert result["correct"] == result["truth"] == result["detections"] == 6, answer
+
+
 def test_detect_finds_a_flat_part_lying_in_the_supports_noisy_band(tmp_path: Path) -> None:
     """View 4's cross is 11 mm high: the table's noise tail above its band is fitted as a second
     layer 7 mm up whose band holds the cross too; the cross fills its cells there, stays, and is

@@ -8,12 +8,21 @@ import numpy as np
 import pytest
 
 from telepick.detector.surface import downsample
-from telepick.detector.viewpoint import bare_viewpoint, lp_viewpoint, single_viewpoint
+from telepick.detector.viewpoint import (
+    bare_viewpoint,
+    fit_lattice,
+    lattice_viewpoint,
+    lp_viewpoint,
+    single_viewpoint,
+)
 
 
-def _ray_cast_view(ray_cast: Callable, eye: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def _ray_cast_view(
+    ray_cast: Callable, eye: np.ndarray, rng: np.random.Generator, *, voxel_m: float = 0.004
+) -> tuple[np.ndarray, np.ndarray]:
     """A table with boxes on it seen by a pinhole sensor at ``eye``, points in the world frame,
-    exact face normals towards the sensor (flat faces: the LP alone lands near the objects)."""
+    exact face normals towards the sensor (flat faces: the LP alone lands near the objects),
+    down-sampled to ``voxel_m`` (0: the depth image's points as they are)."""
     o3d = pytest.importorskip("open3d")
     scene = o3d.t.geometry.RaycastingScene()
     table = o3d.geometry.TriangleMesh.create_box(0.6, 0.6, 0.01)
@@ -26,7 +35,9 @@ def _ray_cast_view(ray_cast: Callable, eye: np.ndarray, rng: np.random.Generator
         box.translate([x, y, 0.0])
         scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(box))
     points, normals = ray_cast(scene, eye, size=(320, 240), noise=lambda t: rng.normal(0, 0.001, len(t)))
-    cloud = downsample(points, 0.004, normals=normals)
+    if not voxel_m:
+        return points, normals
+    cloud = downsample(points, voxel_m, normals=normals)
     return cloud.points, cloud.normals
 
 
@@ -139,3 +150,59 @@ def test_a_scene_of_bare_points_is_prepared_as_seen_from_its_sensor(ray_cast: Ca
     assert scene.viewpoint_searched
     assert not Detector().prepare_scene(points, viewpoint=eye).viewpoint_searched
     assert not Detector().prepare_scene(points - eye).viewpoint_searched  # in the sensor's frame: the origin
+
+
+def _eye(az: float, el_deg: float, range_m: float = 0.75) -> np.ndarray:
+    el = np.radians(el_deg)
+    return range_m * np.array([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
+
+
+def test_a_depth_image_is_seen_from_its_sensor_exactly(ray_cast: Callable) -> None:
+    """A depth image's points lie on its pixels' rays, whatever their noise along them: from a
+    start 15 degrees and 15 cm off, the pinhole fit lands on the sensor."""
+    rng = np.random.default_rng(5)
+    eye = _eye(-2.0, 55)
+    points, _ = _ray_cast_view(ray_cast, eye, rng, voxel_m=0.0)
+    start = _eye(-2.0 + np.radians(15), 50, 0.9)
+    found = lattice_viewpoint(points, start)
+    assert found is not None
+    assert np.linalg.norm(found - eye) < 1e-3
+    # Down-sampled coarser than a pixel's footprint (2.6 mm at 0.75 m): voxels average
+    # neighbouring pixels off their rays, and the fit comes out centimetres off: not one image.
+    for voxel_m in (0.004, 0.006):
+        assert lattice_viewpoint(downsample(points, voxel_m).points, start) is None
+
+
+def test_points_on_no_pixel_grid_have_no_lattice_viewpoint(ray_cast: Callable) -> None:
+    rng = np.random.default_rng(6)
+    eye = _eye(0.5, 50)
+    points, _ = _ray_cast_view(ray_cast, eye, rng, voxel_m=0.0)
+    fitted = fit_lattice(points, eye)
+    assert fitted is not None and fitted.coherence > 0.9  # from the sensor itself: whole pixels apart
+    # Moved 1 mm sideways at random (a sampled surface, a filtered cloud): chance.
+    assert lattice_viewpoint(points + rng.normal(0, 0.001, points.shape), eye) is None
+    # Two views merged: no one pinhole, seen from either.
+    other = _eye(0.5 + np.pi / 2, 50)
+    merged = np.r_[points, _ray_cast_view(ray_cast, other, rng, voxel_m=0.0)[0]]
+    assert lattice_viewpoint(merged, eye) is None and lattice_viewpoint(merged, other) is None
+    # Bad starts and inputs: None, no error.
+    assert lattice_viewpoint(points, np.full(3, np.nan)) is None
+    assert lattice_viewpoint(points[:10], eye) is None
+    assert lattice_viewpoint(points, points.mean(axis=0)) is None
+
+
+def test_a_scene_of_a_depth_images_bare_points_is_fitted_along_its_rays(ray_cast: Callable) -> None:
+    """Bare points of a depth image (no normals, world frame): the searched sensor is made
+    exact on the pixel grid, so the scene is fitted along its rays (not viewpoint_searched)."""
+    from telepick.detector.config import DetectionConfig
+    from telepick.detector.detector import Detector
+
+    rng = np.random.default_rng(7)
+    eye = _eye(2.2, 48)
+    points, _ = _ray_cast_view(ray_cast, eye, rng, voxel_m=0.0)
+    scene = Detector().prepare_scene(points)
+    assert scene.viewpoint is not None and np.linalg.norm(scene.viewpoint - eye) < 1e-3
+    assert not scene.viewpoint_searched
+    # Without the pinhole fit: the search's estimate, degrees off.
+    searched = Detector(DetectionConfig(viewpoint_lattice=False)).prepare_scene(points)
+    assert searched.viewpoint_searched and np.linalg.norm(searched.viewpoint - eye) > 5e-3
