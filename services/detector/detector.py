@@ -638,13 +638,18 @@ class Detector:
                 continue
             # Each turn fitted along the sensor's rays, the one the depth image fits best stays:
             # the rays through the cluster that miss a wrong turn, or meet it off their ranges,
-            # tell it from the part (seeds 0-15 of the bench's twin scenes, every turn fitted:
-            # 9 more parts found than by the choice above, support x share explained x tightness).
+            # and the points seen past it tell it from the part (seeds 0-15 of the bench's twin
+            # scenes, every turn fitted: 9 more parts found than by the choice above, support x
+            # share explained x tightness; 4 more with the points seen past).
             turns = turns or [instance]
             poses = [self._fitted_pose(scene, template, mesh, f) for f in turns]
             points = scene.raw.points[self._raw_members(scene, cluster)]
             sigma = scene.noise_m * self._noise_factor(scene, template, instance.scene_from_model)
-            costs = [ray_cost(mesh, points, scene.viewpoint, sigma, pose) for pose in poses]
+            costs = [
+                ray_cost(mesh, points, scene.viewpoint, sigma, pose) * len(points)
+                + self._seen_through(scene, template, mesh, pose, sigma)
+                for pose in poses
+            ]
             best = max(range(len(turns)), key=lambda i: (not turns[i].lenient, -costs[i]))
             fitted = self._verify(scene, template, poses[best], lenient=turns[best].lenient)
             out.append(fitted if fitted is not None else turns[best])
@@ -1359,6 +1364,26 @@ class Detector:
         if scene.viewpoint is None or scene.viewpoint_searched or scene.noise_m <= 0:
             return None
         return _once(template.cache, "mesh_rays", lambda: MeshRays(template.mesh_vertices, template.mesh_triangles))
+
+    def _seen_through(
+        self, scene: PreparedScene, template: PreparedTemplate, mesh: MeshRays, pose: np.ndarray, sigma_m: float
+    ) -> int:
+        """How many scene points (the support's too) the sensor saw past where the posed mesh
+        would have stopped its rays, by more than the ray fit's last kernel: each costs what a
+        ray that misses costs, as a wrong turn that stands out where the part does not would
+        have hidden the table behind it."""
+        tree, ranges = scene.rays
+        centre = pose[:3, :3] @ template.reference + pose[:3, 3]
+        towards = centre - scene.viewpoint
+        distance = float(np.linalg.norm(towards))
+        if distance <= template.diameter_m:
+            return 0
+        near = tree.query_ball_point(towards / distance, r=template.diameter_m / distance)
+        if not near:
+            return 0
+        directions = tree.data[near]
+        met, _ = mesh.cast(pose[:3, :3].T @ (scene.viewpoint - pose[:3, 3]), directions @ pose[:3, :3])
+        return int(np.count_nonzero(met < ranges[near] - self.config.ray_fit_kernels[-1] * sigma_m))
 
     def _fit_along_rays(self, scene: PreparedScene, template: PreparedTemplate, found: Found) -> Found:
         """``found`` with its pose fitted to a single view's depth along the sensor's rays

@@ -150,3 +150,21 @@ def test_a_near_symmetric_turn_is_told_from_the_part_by_the_rays(mssd_of_found: 
     template = detector.prepare_template(part.name, points, normals=normals, mesh=(vertices, triangles))
     errors = mssd_of_found(detector.detect(prepared, [template]), part.world_from_object, vertices, triangles)
     assert errors and min(errors) < 0.1 * part_diameter(vertices), errors
+
+
+@pytest.mark.parametrize(("seed", "name"), [(2, "tless_obj_25"), (1, "tless_obj_06")])
+def test_a_turn_that_would_hide_what_the_sensor_saw_is_not_chosen(seed: int, name: str, mssd_of_found: Callable) -> None:
+    """The bench's twin cluttered views 2 and 1: the part and its half turn fit their cluster's
+    rays alike (mean costs 0.4665 and 0.4663; 0.5063 and 0.5019), and the half turn was kept
+    (MSSD 0.85 of the diameter). It stands out where the part does not, over table the sensor
+    saw: those rays, seen past it, count against it (Detector._seen_through)."""
+    scene = bench_scene("cluttered", seed)
+    [part] = [o for o in scene.objects if o.name == name]
+    shipped = _templates(sorted(object_catalogue()))
+    points, normals = shipped[name]
+    vertices, triangles = _shipped_mesh(name)
+    detector = Detector(DetectionConfig().for_parts(part_diameter(p) for p, _ in shipped.values()))
+    prepared = detector.prepare_scene(scene.points, colours=scene.colours, normals=scene.normals)
+    template = detector.prepare_template(name, points, normals=normals, mesh=(vertices, triangles))
+    errors = mssd_of_found(detector.detect(prepared, [template]), part.world_from_object, vertices, triangles)
+    assert errors and min(errors) < 0.1 * part_diameter(vertices), errors
