@@ -34,8 +34,8 @@ import numpy as np
 from .config import DetectionConfig
 
 __all__ = [
-    "LatticeFit", "bare_viewpoint", "camera_frame_viewpoint", "fit_lattice", "lattice_viewpoint", "lp_viewpoint", "plane_axes", "single_viewpoint",
-    "view_conflicts",
+    "LatticeFit", "bare_viewpoint", "camera_frame_viewpoint", "fit_lattice", "lattice_viewpoint", "lp_viewpoint",
+    "plane_axes", "single_viewpoint", "view_conflicts",
 ]  # fmt: skip
 
 _DEFAULTS = DetectionConfig.model_fields
@@ -324,12 +324,13 @@ class LatticeFit(NamedTuple):
     spread_m: float  # the centre's standard error, from the residuals
 
 
-def _pixel_offsets(x: np.ndarray, first: np.ndarray, second: np.ndarray, start: np.ndarray) -> np.ndarray:
+def _pixel_offsets(x: np.ndarray, first: np.ndarray, second: np.ndarray, camera: np.ndarray) -> np.ndarray:
     """Pixel offsets (u, v) from ``first`` to ``second`` points seen by the pinhole ``x``: its
-    centre, a turn (rotation vector) of the camera frame ``start`` and the log focal lengths."""
+    centre, a turn (rotation vector) of the starting ``camera_from_world`` rotation ``camera``
+    and the log focal lengths (0: offsets on the image plane at unit depth)."""
     from scipy.spatial.transform import Rotation
 
-    camera_from_world = Rotation.from_rotvec(x[3:6]).as_matrix() @ start
+    camera_from_world = Rotation.from_rotvec(x[3:6]).as_matrix() @ camera
     focal = np.exp(x[6:8])
     a, b = (first - x[:3]) @ camera_from_world.T, (second - x[:3]) @ camera_from_world.T
     return focal * (b[:, :2] / b[:, 2:] - a[:, :2] / a[:, 2:])
@@ -376,7 +377,8 @@ def fit_lattice(points: np.ndarray, start: np.ndarray, *, pairs: int = 10000, se
         return None
     axis /= np.linalg.norm(axis)
     camera = np.array([*plane_axes(axis), axis])
-    # Roll: the nearest neighbours' steps lie along the pixel rows and columns.
+    # Roll: the nearest neighbours' steps lie along the pixel rows and columns; the focal
+    # lengths: one pixel is their usual step along each.
     nearest = first[: len(pick)], second[: len(pick)]
     steps = _pixel_offsets(np.r_[start, np.zeros(5)], *nearest, camera)
     roll = np.angle(np.mean(np.exp(4j * np.arctan2(steps[:, 1], steps[:, 0])))) / 4
