@@ -314,6 +314,7 @@ def single_viewpoint(
 # points moved 0.2 mm sideways spread 3-40 mm (up to 3 cm off); fused scans score 0.02-0.1.
 _LATTICE_COHERENCE = 0.3
 _LATTICE_SPREAD_M = 0.0025
+_LATTICE_EVALUATIONS = 100  # per Levenberg-Marquardt run: a fit that has not converged by then finds no grid
 
 
 class LatticeFit(NamedTuple):
@@ -361,7 +362,7 @@ def fit_lattice(points: np.ndarray, start: np.ndarray, *, pairs: int = 10000, se
     """The pinhole fitted as :func:`lattice_viewpoint` does, or None (too few points, no start).
     The camera starts looking from ``start`` at the points' centroid, its roll and focal lengths
     read off the pairs' offsets."""
-    from scipy.optimize import least_squares
+    from scipy.optimize import OptimizeResult, least_squares
     from scipy.spatial import cKDTree
 
     points = np.asarray(points, dtype=np.float64)
@@ -389,14 +390,25 @@ def fit_lattice(points: np.ndarray, start: np.ndarray, *, pairs: int = 10000, se
     with np.errstate(all="ignore"):
         x0 = np.r_[start, 0.0, 0.0, roll, -np.log([np.median(steps[across, 0]), np.median(steps[~across, 1])])]
 
-        def residuals(x: np.ndarray) -> np.ndarray:
-            return np.sin(np.pi * _pixel_offsets(x, first, second, camera)).reshape(-1)
+        def fitted(x: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[OptimizeResult, float]:
+            """The pinhole fitted from ``x`` to the pairs ``a``-``b``, and its coherence on them."""
+            fit = least_squares(
+                lambda x: np.sin(np.pi * _pixel_offsets(x, a, b, camera)).reshape(-1), x,
+                method="lm", xtol=1e-12, ftol=1e-12, max_nfev=_LATTICE_EVALUATIONS,
+            )  # fmt: skip
+            return fit, float(np.nan_to_num(np.cos(2 * np.pi * _pixel_offsets(fit.x, a, b, camera))).mean())
 
-        if not np.all(np.isfinite(residuals(x0))):
+        if not np.all(np.isfinite(_pixel_offsets(x0, first, second, camera))):
             return None  # points behind the start, or on one another
-        fit = least_squares(residuals, x0, method="lm", xtol=1e-12, ftol=1e-12, max_nfev=400)
-        offsets = _pixel_offsets(fit.x, first, second, camera)
-        coherence = float(np.nan_to_num(np.cos(2 * np.pi * offsets)).mean())
+        # A fifth of the pairs finds the grid where there is one (the bench's views converge in
+        # 6-90 evaluations; from the start, all the pairs ran one off), at a fifth of the cost
+        # where there is none (a fused scan: 0.2 s, not 3); all of them then set the centre tight.
+        few = max(len(pick) // 5, min(len(pick), 50))
+        coarse = np.r_[:few, len(pick) : len(pick) + few]
+        fit, coherence = fitted(x0, first[coarse], second[coarse])
+        if coherence < _LATTICE_COHERENCE:
+            return LatticeFit(fit.x[:3].copy(), coherence, np.inf)
+        fit, coherence = fitted(fit.x, first, second)
         variance = float(fit.fun @ fit.fun) / max(len(fit.fun) - len(fit.x), 1)
         normal = fit.jac.T @ fit.jac
     if np.linalg.matrix_rank(normal) < len(fit.x):

@@ -206,3 +206,20 @@ def test_a_scene_of_a_depth_images_bare_points_is_fitted_along_its_rays(ray_cast
     # Without the pinhole fit: the search's estimate, degrees off.
     searched = Detector(DetectionConfig(viewpoint_lattice=False)).prepare_scene(points)
     assert searched.viewpoint_searched and np.linalg.norm(searched.viewpoint - eye) > 5e-3
+
+
+def test_a_depth_image_is_seen_from_its_sensor_from_a_start_half_a_metre_off() -> None:
+    """The bench's tenth view of made-up parts (bench.unseen_scene("view", 9, ...)) as bare
+    points: the search puts its sensor 46 cm off. Fitted on all the pairs from there, the pinhole
+    ran off (400 evaluations, no grid); on a fifth of them first it lands on the sensor."""
+    from telepick.detector.bench import UNSEEN_SEED, bench_scene
+    from telepick.detector.config import DetectionConfig
+    from telepick.detector.detector import Detector
+    from telepick.detector.scenes import unseen_parts
+
+    scene = bench_scene("view", 9, meshes=unseen_parts(UNSEEN_SEED + 9))
+    eye = scene.cameras[0][:3, 3]
+    searched = Detector(DetectionConfig(viewpoint_lattice=False)).prepare_scene(scene.points, colours=scene.colours)
+    assert np.linalg.norm(searched.viewpoint - eye) > 0.3
+    prepared = Detector().prepare_scene(scene.points, colours=scene.colours)
+    assert not prepared.viewpoint_searched and np.linalg.norm(prepared.viewpoint - eye) < 1e-3
