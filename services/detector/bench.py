@@ -278,10 +278,9 @@ def _templates(names: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     return {name: (_shipped_model(name).points, _shipped_model(name).normals) for name in names}
 
 
-def _shipped_mesh(name: str) -> tuple[np.ndarray, np.ndarray]:
+def _shipped_mesh(name: str) -> tuple[np.ndarray, np.ndarray] | None:
     """A shipped part's mesh (vertices, triangles), as its template's file holds it."""
-    model = _shipped_model(name)
-    return model.mesh_vertices, model.mesh_triangles
+    return _shipped_model(name).mesh
 
 
 SCALE_OUT_REPEATS = 3

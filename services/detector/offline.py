@@ -141,6 +141,4 @@ def detect_files(
 
 def _mesh(model: LoadedModel, scale: float) -> tuple[np.ndarray, np.ndarray] | None:
     """A template file's mesh (vertices scaled as its points), None for a cloud."""
-    if model.mesh_vertices is None or model.mesh_triangles is None:
-        return None
-    return model.mesh_vertices * scale, model.mesh_triangles
+    return None if model.mesh is None else (model.mesh[0] * scale, model.mesh[1])

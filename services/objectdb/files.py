@@ -32,6 +32,13 @@ class LoadedModel:
     mesh_vertices: np.ndarray | None = None
     mesh_triangles: np.ndarray | None = None
 
+    @property
+    def mesh(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(vertices, triangles) when the file had a mesh, else None."""
+        if self.mesh_vertices is None or self.mesh_triangles is None:
+            return None
+        return self.mesh_vertices, self.mesh_triangles
+
 
 def sample_surface(
     vertices: np.ndarray,
