@@ -56,7 +56,8 @@ class DetectionConfig(_Section):
     )
     workers: int = Field(
         default=2, ge=1,
-        description="Threads one detection runs its templates on (same result as 1; one instance per core: set 1)",
+        description="Threads one detection runs its templates on (same result as 1; one instance per core: set 1), "
+        "and the most its k-d tree queries and ray casts take: an instance set to 1 stays on one core",
     )
     open3d_threads: int = Field(
         default=1, ge=0,

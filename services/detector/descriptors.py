@@ -59,6 +59,7 @@ def local_reference_frames(
     normals: np.ndarray | None = None,
     keypoint_normals: np.ndarray | None = None,
     min_normal_cos: float | None = None,
+    workers: int = -1,
 ) -> np.ndarray:
     """(K, 3, 3) frames, rows ``x, y, z`` in the points' frame (so ``local = L @ (q - p)``).
 
@@ -66,10 +67,11 @@ def local_reference_frames(
     normals are more repeatable than a majority vote on a nearly flat patch), and with
     ``min_normal_cos`` neighbours whose normal turns away from the keypoint's by more than that
     are left out of the support: a sensor never sees a surface and its back together, so a
-    template's support then matches what a view of it shows.
+    template's support then matches what a view of it shows. ``workers``: the k-d tree
+    queries' threads (-1: every core).
     """
     tree = tree or cKDTree(points)
-    owner, index = radius_neighbours(tree, keypoints, radius_m, max_neighbours=max_neighbours)
+    owner, index = radius_neighbours(tree, keypoints, radius_m, max_neighbours=max_neighbours, workers=workers)
     owner, index = _facing(owner, index, normals, keypoint_normals, min_normal_cos)
     return _frames(points, keypoints, owner, index, radius_m, normals_z=keypoint_normals)
 
@@ -151,6 +153,7 @@ def shot_descriptors(
     keypoint_normals: np.ndarray | None = None,
     min_normal_cos: float | None = None,
     chunk: int = 65_536,
+    workers: int = -1,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(descriptors, frames)``: (K, 1344) colour SHOT with ``lab`` colours, else (K, 352) SHOT.
 
@@ -158,11 +161,11 @@ def shot_descriptors(
     ``frame_radius_m`` (default ``radius_m``) is the frame's support: larger than the
     descriptor's, it makes the frame far steadier under keypoint shifts and noise. With
     ``keypoint_normals`` and ``min_normal_cos`` the supports leave out surfaces facing away
-    (see :func:`local_reference_frames`).
+    (see :func:`local_reference_frames`). ``workers``: the k-d tree queries' threads (-1: every core).
     """
     tree = tree or cKDTree(points)
     k = len(keypoints)
-    owner, index = radius_neighbours(tree, keypoints, radius_m, max_neighbours=max_neighbours)
+    owner, index = radius_neighbours(tree, keypoints, radius_m, max_neighbours=max_neighbours, workers=workers)
     owner, index = _facing(owner, index, normals, keypoint_normals, min_normal_cos)
     if frames is None:
         if frame_radius_m is None or frame_radius_m == radius_m:
@@ -170,11 +173,11 @@ def shot_descriptors(
         else:
             frames = local_reference_frames(
                 points, keypoints, radius_m=frame_radius_m, tree=tree, max_neighbours=max_neighbours,
-                normals=normals, keypoint_normals=keypoint_normals, min_normal_cos=min_normal_cos,
+                normals=normals, keypoint_normals=keypoint_normals, min_normal_cos=min_normal_cos, workers=workers,
             )  # fmt: skip
     colour = lab is not None
     if colour and keypoint_lab is None:
-        _, nearest = tree.query(keypoints, workers=-1)
+        _, nearest = tree.query(keypoints, workers=workers)
         keypoint_lab = lab[nearest]
     length = SHOT_COLOUR_LENGTH if colour else SHOT_LENGTH
     out = np.zeros(k * length)

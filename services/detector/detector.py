@@ -283,7 +283,9 @@ class Detector:
         tree = cKDTree(cloud.points)
         centre = cloud.points.mean(axis=0)
         # Normals estimated as the scene's are (same smoothing), signed by the given ones.
-        normals_ = surface_normals(cloud.points, tree, radius_m=c.normal_radius_m, knn=c.normal_knn, viewpoint=None)
+        normals_ = surface_normals(
+            cloud.points, tree, radius_m=c.normal_radius_m, knn=c.normal_knn, viewpoint=None, workers=c.workers
+        )
         reference = cloud.normals if cloud.normals is not None else cloud.points - centre
         flip = np.einsum("ij,ij->i", normals_, reference) < 0
         normals_[flip] *= -1
@@ -305,8 +307,9 @@ class Detector:
         # The refinement's target: the template at the refinement voxel, normals signed as above.
         fine = downsample(points, c.refine_voxel_m, normals=normals)
         fine_normals = surface_normals(
-            fine.points, cKDTree(fine.points), radius_m=c.normal_radius_m, knn=c.normal_knn, viewpoint=None
-        )
+            fine.points, cKDTree(fine.points), radius_m=c.normal_radius_m, knn=c.normal_knn, viewpoint=None,
+            workers=c.workers,
+        )  # fmt: skip
         reference = fine.normals if fine.normals is not None else fine.points - centre
         fine_normals[np.einsum("ij,ij->i", fine_normals, reference) < 0] *= -1
         fine = Cloud(fine.points, None, fine_normals)
@@ -472,14 +475,14 @@ class Detector:
         # Normals at the working resolution; given normals (or the viewpoint) only sign them.
         normals_ = surface_normals(
             cloud.points, tree, radius_m=c.normal_radius_m, knn=c.normal_knn,
-            viewpoint=seen_from if cloud.normals is None else None,
+            viewpoint=seen_from if cloud.normals is None else None, workers=c.workers,
         )  # fmt: skip
         if cloud.normals is not None:
             flip = np.einsum("ij,ij->i", normals_, cloud.normals) < 0
             normals_[flip] *= -1
         harris = harris3d(
             cloud.points, normals_, radius_m=c.harris_radius_m, nms_radius_m=c.harris_nms_radius_m,
-            threshold=c.harris_threshold, tree=tree,
+            threshold=c.harris_threshold, tree=tree, workers=c.workers,
         )  # fmt: skip
         grid = grid_subsample(cloud.points, c.scene_spacing_m) if c.scene_spacing_m > 0 else np.zeros(0, np.int64)
         keypoints = np.r_[harris, np.setdiff1d(grid, harris)].astype(np.int64)
@@ -508,7 +511,7 @@ class Detector:
         pick = np.arange(len(points))
         if c.viewpoint_refine_sample and len(points) > c.viewpoint_refine_sample:
             pick = np.random.default_rng(1).choice(len(points), c.viewpoint_refine_sample, replace=False)
-        index = neighbours(cKDTree(points), points[pick], k=c.normal_knn, radius_m=c.normal_radius_m)
+        index = neighbours(cKDTree(points), points[pick], k=c.normal_knn, radius_m=c.normal_radius_m, workers=c.workers)
         lines = estimate_normals(points, index, centres=points[pick])
         return bare_viewpoint(points[pick], lines, up=None if plane is None else plane[:3])
 
@@ -1023,7 +1026,7 @@ class Detector:
         return shot_descriptors(
             points, normals, centres, radius_m=radius_m, lab=lab, keypoint_lab=centre_lab, tree=tree,
             max_neighbours=c.descriptor_max_neighbours, frame_radius_m=frame_radius_m,
-            keypoint_normals=centre_normals, min_normal_cos=c.facing_cos,
+            keypoint_normals=centre_normals, min_normal_cos=c.facing_cos, workers=c.workers,
         )  # fmt: skip
 
     def scene_descriptors(
@@ -1177,7 +1180,9 @@ class Detector:
         guessed (no normals, no viewpoint) the lines are compared instead.
         """
         moved = transform_points(pose, template.points)
-        distance, index = scene.tree.query(moved, distance_upper_bound=distance_m, workers=query_workers(len(moved)))
+        distance, index = scene.tree.query(
+            moved, distance_upper_bound=distance_m, workers=query_workers(len(moved), self.config.workers)
+        )
         found = np.isfinite(distance)
         cos = np.einsum("ij,ij->i", template.normals[found] @ pose[:3, :3].T, scene.normals[index[found]])
         if not scene.oriented:  # guessed signs: only the normals' lines can be compared
@@ -1347,7 +1352,8 @@ class Detector:
 
         def raw_nearest() -> np.ndarray:
             _, nearest = scene.tree.query(
-                scene.raw.points, distance_upper_bound=self.config.voxel_m, workers=query_workers(len(scene.raw.points))
+                scene.raw.points, distance_upper_bound=self.config.voxel_m,
+                workers=query_workers(len(scene.raw.points), self.config.workers),
             )
             return nearest  # len(scene.points): far from every working point
 
@@ -1363,7 +1369,7 @@ class Detector:
             return None
         if scene.viewpoint is None or scene.viewpoint_searched or scene.noise_m <= 0:
             return None
-        return _once(template.cache, "mesh_rays", lambda: MeshRays(template.mesh_vertices, template.mesh_triangles))
+        return _once(template.cache, "mesh_rays", lambda: MeshRays(template.mesh_vertices, template.mesh_triangles, threads=self.config.workers))
 
     def _seen_through(
         self, scene: PreparedScene, template: PreparedTemplate, mesh: MeshRays, pose: np.ndarray, sigma_m: float
@@ -1539,7 +1545,7 @@ class Detector:
         # distances) cannot be: a solid hides what is inside it.
         near = self._crop(scene, template, pose, Cloud(scene.points))
         local = transform_points(np.linalg.inv(pose), scene.points[near])
-        d, nearest = template.tree.query(local, workers=query_workers(len(local)))
+        d, nearest = template.tree.query(local, workers=query_workers(len(local), c.workers))
         signed = np.einsum("ij,ij->i", local - template.points[nearest], template.normals[nearest])
         inside = int(np.count_nonzero((signed < -2 * inlier_m) & (d > 2 * inlier_m)))
         violation = inside / max(inliers, 1)

@@ -16,21 +16,22 @@ __all__ = ["harris3d", "harris_response", "iss_keypoints", "radius_neighbours"]
 
 
 def radius_neighbours(
-    tree: cKDTree, queries: np.ndarray, radius_m: float, *, max_neighbours: int = 0
+    tree: cKDTree, queries: np.ndarray, radius_m: float, *, max_neighbours: int = 0, workers: int = -1
 ) -> tuple[np.ndarray, np.ndarray]:
     """Every tree point within ``radius_m`` of each query, flat: ``(owner, index)`` int arrays.
 
     ``owner[i]`` is the query that ``index[i]`` belongs to. ``max_neighbours > 0`` keeps the
     nearest that many per query (a kNN query bounded by the radius), which bounds the cost.
+    ``workers``: the query's threads (-1: every core).
     """
     if max_neighbours > 0:
         k = min(max_neighbours, tree.n)
-        _, index = tree.query(queries, k=k, distance_upper_bound=radius_m, workers=-1)
+        _, index = tree.query(queries, k=k, distance_upper_bound=radius_m, workers=workers)
         index = index.reshape(len(queries), k)
         owner = np.repeat(np.arange(len(queries)), k).reshape(len(queries), k)
         valid = index < tree.n
         return owner[valid], index[valid]
-    lists = tree.query_ball_point(queries, radius_m, workers=-1, return_sorted=False)
+    lists = tree.query_ball_point(queries, radius_m, workers=workers, return_sorted=False)
     lengths = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(lists))
     if lengths.sum() == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
@@ -69,21 +70,23 @@ def harris3d(
     max_neighbours: int = 48,
     tree: cKDTree | None = None,
     return_response: bool = False,
+    workers: int = -1,
 ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Indices of the Harris-3D keypoints (strongest first), optionally with every response.
 
     ``threshold`` is on ``det(C)`` above the planar floor ``-k`` (a corner of three orthogonal
     faces reaches 1/27); the neighbourhood is at most ``max_neighbours`` within ``radius_m``.
+    ``workers``: the k-d tree queries' threads (-1: every core).
     """
     tree = tree or cKDTree(points)
     m = min(max_neighbours, len(points))
-    _, index = tree.query(points, k=m, distance_upper_bound=radius_m, workers=-1)
+    _, index = tree.query(points, k=m, distance_upper_bound=radius_m, workers=workers)
     index = index.reshape(len(points), m)
     valid = index < len(points)
     index = np.where(valid, index, np.arange(len(points))[:, None])
     response = harris_response(normals, index, valid) + 0.04  # 0 on planes and edges
     # Non-maximum suppression: a keypoint beats every neighbour within nms_radius_m.
-    _, nms_index = tree.query(points, k=m, distance_upper_bound=nms_radius_m, workers=-1)
+    _, nms_index = tree.query(points, k=m, distance_upper_bound=nms_radius_m, workers=workers)
     nms_index = nms_index.reshape(len(points), m)
     nms_valid = nms_index < len(points)
     padded = np.r_[response, -np.inf]

@@ -29,11 +29,13 @@ __all__ = ["MeshRays", "RayFit", "fit_along_rays", "ray_cost"]
 
 
 class MeshRays:
-    """A mesh (model frame) ready for ray casting (built once per template)."""
+    """A mesh (model frame) ready for ray casting (built once per template); ``threads`` per
+    cast (0: every core)."""
 
-    def __init__(self, vertices: np.ndarray, triangles: np.ndarray) -> None:
+    def __init__(self, vertices: np.ndarray, triangles: np.ndarray, *, threads: int = 0) -> None:
         import open3d as o3d
 
+        self.threads = threads
         self._scene = o3d.t.geometry.RaycastingScene()
         self._scene.add_triangles(
             o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
@@ -48,7 +50,7 @@ class MeshRays:
         rays = np.empty((len(directions), 6), dtype=np.float32)
         rays[:, :3] = origin
         rays[:, 3:] = directions
-        hits = self._scene.cast_rays(o3d.core.Tensor(rays))
+        hits = self._scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.threads)
         return hits["t_hit"].numpy().astype(np.float64), hits["primitive_normals"].numpy().astype(np.float64)
 
 

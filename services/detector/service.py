@@ -27,8 +27,9 @@ Only the leader (the first live instance by name) acts on a new model or answers
 ``initialize``; every instance keeps the latest published Detections and answers queries for
 them. Templates are prepared once and kept until the library says they changed. Detection runs in a
 worker thread so the loop keeps answering; within it, ``detection.workers`` threads share the
-templates (default 2, the same result as 1). Deployed as one instance per core, set it to 1
-(``TELEPICK_DETECTOR_DETECTION__WORKERS=1``): the instances then share the cores.
+templates (default 2, the same result as 1), and its k-d tree queries and ray casts take no
+more threads than that. Deployed as one instance per core, set it to 1
+(``TELEPICK_DETECTOR_DETECTION__WORKERS=1``): the instances then share the cores, one each.
 """
 
 from __future__ import annotations

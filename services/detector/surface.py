@@ -40,9 +40,11 @@ def surface_normals(
     radius_m: float,
     knn: int = 16,
     viewpoint: np.ndarray | None = None,
+    workers: int = -1,
 ) -> np.ndarray:
-    """Unit normals (N, 3) from each point's neighbourhood, oriented (see the module doc)."""
-    index = neighbours(tree, points, k=knn, radius_m=radius_m)
+    """Unit normals (N, 3) from each point's neighbourhood, oriented (see the module doc);
+    ``workers``: the neighbour query's threads at most (-1: every core)."""
+    index = neighbours(tree, points, k=knn, radius_m=radius_m, workers=workers)
     normals = estimate_normals(points, index, viewpoint=viewpoint)
     if viewpoint is None:
         normals = orient_consistently(normals, index, points=points)

@@ -16,16 +16,18 @@ __all__ = ["adaptive_normals", "estimate_normals", "normals_and_variation", "nei
 
 
 def neighbours(
-    tree: cKDTree, points: np.ndarray, *, k: int, radius_m: float, self_index: np.ndarray | None = None
+    tree: cKDTree, points: np.ndarray, *, k: int, radius_m: float, self_index: np.ndarray | None = None,
+    workers: int = -1,
 ) -> np.ndarray:
     """Indices (N, k) of each point's k nearest neighbours within ``radius_m``.
 
     Missing neighbours (fewer than k inside the radius) are replaced by the point itself, so
     they add nothing to a covariance or a gradient fit. The point itself is row ``i`` of the
     tree's cloud unless ``self_index`` says which rows ``points`` are (a subset of the cloud).
+    ``workers``: the most threads the query may take (-1: every core; see ``query_workers``).
     """
     k = min(k, tree.n)
-    _, index = tree.query(points, k=k, distance_upper_bound=radius_m, workers=query_workers(len(points)))
+    _, index = tree.query(points, k=k, distance_upper_bound=radius_m, workers=query_workers(len(points), workers))
     index = index.reshape(len(points), k)
     missing = index >= tree.n
     if missing.any():

@@ -22,10 +22,11 @@ __all__ = [
 ]
 
 
-def query_workers(n: int) -> int:
+def query_workers(n: int, most: int = -1) -> int:
     """Threads for a k-d tree query of ``n`` points: scipy starts Python threads per call, which
-    costs more than it saves below some tens of thousands of points."""
-    return -1 if n >= 30000 else 1
+    costs more than it saves below some tens of thousands of points. ``most``: at most this
+    many (-1: every core)."""
+    return most if n >= 30000 else 1
 
 
 class FrameError(ValueError):

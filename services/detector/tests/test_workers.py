@@ -1,11 +1,19 @@
-"""Detection on threads (``DetectionConfig.workers``) gives what one thread gives, bit for bit."""
+"""Detection on threads (``DetectionConfig.workers``) gives what one thread gives, bit for bit,
+and one worker keeps to one thread."""
 
 from __future__ import annotations
 
-import numpy as np
+from typing import Any
 
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from telepick.detector import descriptors, keypoints
+from telepick.detector import detector as detector_module
 from telepick.detector.config import DetectionConfig
 from telepick.detector.detector import Detector, Found
+from telepick.detector.rayfit import MeshRays
 from telepick.detector.scenes import make_scene
 from telepick.objectdb.files import load_model
 from telepick.robot.assets import asset_path, object_catalogue
@@ -49,3 +57,40 @@ def test_two_workers_detect_exactly_what_one_does() -> None:
     assert names == sorted(names, key=two[2].index) and len(set(names)) >= 2
     assert _same(one[0], two[0])
     assert _same(one[1], two[1]) and len(one[1]) >= 2
+
+
+def test_one_worker_keeps_its_queries_and_casts_on_one_thread(monkeypatch: pytest.MonkeyPatch) -> None:
+    # Deployed one instance per core (workers=1), an instance that takes a second core in its
+    # large k-d tree queries or ray casts slows its neighbour: every one of them must ask for
+    # one thread; with two workers the scene's large queries take two.
+    threads: list[int] = []
+
+    class Spy(cKDTree):
+        def query(self, *args: Any, workers: int = 1, **kwargs: Any) -> Any:
+            threads.append(workers)
+            return super().query(*args, workers=workers, **kwargs)
+
+        def query_ball_point(self, *args: Any, workers: int = 1, **kwargs: Any) -> Any:
+            threads.append(workers)
+            return super().query_ball_point(*args, workers=workers, **kwargs)
+
+    for module in (detector_module, descriptors, keypoints):
+        monkeypatch.setattr(module, "cKDTree", Spy)
+    casts: list[int] = []
+    cast = MeshRays.cast
+    monkeypatch.setattr(MeshRays, "cast", lambda self, *a: casts.append(self.threads) or cast(self, *a))
+    scene = make_scene(seed=1, objects=3, kind="view")
+    name = scene.objects[0].name
+    model = load_model(asset_path(object_catalogue()[name]))
+    for workers in (1, 2):
+        threads.clear()
+        casts.clear()
+        detector = Detector(DetectionConfig(workers=workers))
+        view = detector.prepare_scene(scene.points, colours=scene.colours, normals=scene.normals)
+        if workers == 2:
+            assert 2 in threads and not casts
+            break
+        template = detector.prepare_template(name, model.points, normals=model.normals, mesh=model.mesh)
+        assert detector.detect(view, [template])  # found, fitted along the rays
+        assert threads and set(threads) == {1}
+        assert casts and set(casts) == {1}
