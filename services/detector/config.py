@@ -376,7 +376,20 @@ class DetectionConfig(_Section):
     ray_fit_kernels: list[float] = Field(
         default=[5.0, 2.5], min_length=1, description="Its Tukey kernels, in sigmas of the depth noise, a stage each"
     )
+    ray_fit_final_kernel: float = Field(
+        default=4.0, ge=0,
+        description="The kept pose's last stage of the fit, after ray_fit_kernels (sigmas; 0: none): the depth noise is "
+        "Gaussian, and Tukey's kernel at 2.5 sigmas weighs down residuals well inside its spread; wider, it sets small "
+        "parts closer (the bench's made-up parts, seeds 0-11: mean rotation of views 1.82 -> 1.64 deg, of cluttered "
+        "views 1.68 -> 1.61). The choice among turns is made on the fits before it (ray_choice_kernel): made on the "
+        "wider ones it turned twin parts wrongly in cluttered views",
+    )
     ray_fit_iterations: int = Field(default=20, ge=1, description="Levenberg-Marquardt steps per stage")
+    ray_choice_kernel: float = Field(
+        default=2.5, gt=0,
+        description="Choosing among a part's near-symmetric turns: a ray meeting a fitted turn farther off its range than "
+        "this many sigmas costs what a miss costs, and a scene point seen farther past it counts as seen through",
+    )
     ray_fit_points: int = Field(default=1500, ge=20, description="Rays it casts per instance (a sample of its points)")
     ray_fit_min_cos: float = Field(
         default=0.15, ge=0, lt=1,

@@ -39,6 +39,7 @@ model (a soft share, so the better of two near-symmetric twins wins).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import threading
 from collections.abc import Callable, Hashable
@@ -649,11 +650,14 @@ class Detector:
             points = scene.raw.points[self._raw_members(scene, cluster)]
             sigma = scene.noise_m * self._noise_factor(scene, template, instance.scene_from_model)
             costs = [
-                ray_cost(mesh, points, scene.viewpoint, sigma, pose) * len(points)
+                ray_cost(mesh, points, scene.viewpoint, sigma, pose, kernel=self.config.ray_choice_kernel) * len(points)
                 + self._seen_through(scene, template, mesh, pose, sigma)
                 for pose in poses
             ]
             best = max(range(len(turns)), key=lambda i: (not turns[i].lenient, -costs[i]))
+            if c.ray_fit_final_kernel > 0:  # the kept turn's last stage (the choice's fits stop short of it)
+                chosen = dataclasses.replace(turns[best], scene_from_model=poses[best])
+                poses[best] = self._fitted_pose(scene, template, mesh, chosen, [c.ray_fit_final_kernel])
             fitted = self._verify(scene, template, poses[best], lenient=turns[best].lenient)
             out.append(fitted if fitted is not None else turns[best])
         return self.resolve(out)
@@ -1375,7 +1379,7 @@ class Detector:
         self, scene: PreparedScene, template: PreparedTemplate, mesh: MeshRays, pose: np.ndarray, sigma_m: float
     ) -> int:
         """How many scene points (the support's too) the sensor saw past where the posed mesh
-        would have stopped its rays, by more than the ray fit's last kernel: each costs what a
+        would have stopped its rays, by more than ``ray_choice_kernel`` sigmas: each costs what a
         ray that misses costs, as a wrong turn that stands out where the part does not would
         have hidden the table behind it."""
         tree, ranges = scene.rays
@@ -1389,7 +1393,7 @@ class Detector:
             return 0
         directions = tree.data[near]
         met, _ = mesh.cast(pose[:3, :3].T @ (scene.viewpoint - pose[:3, 3]), directions @ pose[:3, :3])
-        return int(np.count_nonzero(met < ranges[near] - self.config.ray_fit_kernels[-1] * sigma_m))
+        return int(np.count_nonzero(met < ranges[near] - self.config.ray_choice_kernel * sigma_m))
 
     def _fit_along_rays(self, scene: PreparedScene, template: PreparedTemplate, found: Found) -> Found:
         """``found`` with its pose fitted to a single view's depth along the sensor's rays
@@ -1398,16 +1402,25 @@ class Detector:
         mesh = self._ray_mesh(scene, template)
         if mesh is None:
             return found
-        pose = self._fitted_pose(scene, template, mesh, found)
+        pose = self._fitted_pose(scene, template, mesh, found, self._kept_kernels())
         if pose is found.scene_from_model:  # not fitted: nothing to verify again
             return found
         fitted = self._verify(scene, template, pose, lenient=found.lenient)
         return fitted if fitted is not None else found
 
-    def _fitted_pose(self, scene: PreparedScene, template: PreparedTemplate, mesh: MeshRays, found: Found) -> np.ndarray:
+    def _kept_kernels(self) -> list[float]:
+        """The fit of a pose that is kept: ``ray_fit_kernels``, then ``ray_fit_final_kernel``."""
+        c = self.config
+        return [*c.ray_fit_kernels, *([c.ray_fit_final_kernel] if c.ray_fit_final_kernel > 0 else [])]
+
+    def _fitted_pose(
+        self, scene: PreparedScene, template: PreparedTemplate, mesh: MeshRays, found: Found,
+        kernels: list[float] | None = None,
+    ) -> np.ndarray:
         """``found``'s pose fitted along the rays through its cluster's points (the crop's where
-        it has no cluster of its own); its own pose where the fit turns or moves it farther than
-        a refinement would (it left the part) or too few points are there."""
+        it has no cluster of its own), stage by stage through ``kernels`` (``ray_fit_kernels``
+        by default); its own pose where the fit turns or moves it farther than a refinement
+        would (it left the part) or too few points are there."""
         c = self.config
         pose = found.scene_from_model
         if found.cluster >= 0 and found.coverage >= c.alternative_min_coverage:  # its own cluster
@@ -1421,7 +1434,8 @@ class Detector:
         sigma = scene.noise_m * self._noise_factor(scene, template, pose)
         fit = fit_along_rays(
             mesh, scene.raw.points[members], scene.viewpoint, sigma, pose,
-            kernels=tuple(c.ray_fit_kernels), iterations=c.ray_fit_iterations, min_cos=c.ray_fit_min_cos,
+            kernels=tuple(c.ray_fit_kernels if kernels is None else kernels), iterations=c.ray_fit_iterations,
+            min_cos=c.ray_fit_min_cos,
         )  # fmt: skip
         turn = rotation_angle_deg(pose[:3, :3].T @ fit.pose[:3, :3])
         if turn > c.ray_fit_max_turn_deg or _centre_shift(pose, fit.pose, template) > c.cluster_refine_max_shift * template.diameter_m:

@@ -66,7 +66,9 @@ def test_detect_fits_made_up_parts_along_the_rays_of_the_files_pixel_grid(tmp_pa
     """View 3 as a PLY of bare points: its sensor, searched from them, is made exact on the
     depth image's pixel grid (viewpoint.lattice_viewpoint), so the parts are fitted along its
     rays. Both brackets were lost before, one turned half round (MSSD 0.84 of its diameter),
-    one just off (0.104); now all six parts are found, no more."""
+    one just off (0.104); now all six parts are found, no more. The 55 mm bracket's fit ends
+    with the wider kernel (ray_fit_final_kernel): 5.9 degrees off with Tukey's at 2.5 sigmas,
+    3.5 now."""
     from telepick.detector.detector import Detector
 
     scene, parts, _, answer = unseen_scene("view", 3, tmp_path)
@@ -77,6 +79,11 @@ def test_detect_fits_made_up_parts_along_the_rays_of_the_files_pixel_grid(tmp_pa
     syms = {name: symmetries(v, t) for name, (v, t) in parts.items()}
     result = score(scene, found, {n: v for n, (v, _) in parts.items()}, syms)
     assert result["correct"] == result["truth"] == result["detections"] == 6, answer
+    name = "unseen_7003_4_bracket"
+    (truth,) = [o.world_from_object for o in scene.objects if o.name == name]
+    (pose,) = [p for n, p in found if n == name]
+    rotation = _errors(pose, _closest_symmetric(pose, truth, parts[name][0], syms[name]))[1]
+    assert rotation < 4.5, rotation
 
 
 def test_detect_finds_a_flat_part_lying_in_the_supports_noisy_band(tmp_path: Path) -> None:
