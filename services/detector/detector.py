@@ -650,7 +650,7 @@ class Detector:
             points = scene.raw.points[self._raw_members(scene, cluster)]
             sigma = scene.noise_m * self._noise_factor(scene, template, instance.scene_from_model)
             costs = [
-                ray_cost(mesh, points, scene.viewpoint, sigma, pose, kernel=self.config.ray_choice_kernel) * len(points)
+                ray_cost(mesh, points, scene.viewpoint, sigma, pose, kernel=c.ray_choice_kernel) * len(points)
                 + self._seen_through(scene, template, mesh, pose, sigma)
                 for pose in poses
             ]
@@ -1373,7 +1373,10 @@ class Detector:
             return None
         if scene.viewpoint is None or scene.viewpoint_searched or scene.noise_m <= 0:
             return None
-        return _once(template.cache, "mesh_rays", lambda: MeshRays(template.mesh_vertices, template.mesh_triangles, threads=self.config.workers))
+        return _once(
+            template.cache, "mesh_rays",
+            lambda: MeshRays(template.mesh_vertices, template.mesh_triangles, threads=self.config.workers),
+        )  # fmt: skip
 
     def _seen_through(
         self, scene: PreparedScene, template: PreparedTemplate, mesh: MeshRays, pose: np.ndarray, sigma_m: float
@@ -1402,16 +1405,13 @@ class Detector:
         mesh = self._ray_mesh(scene, template)
         if mesh is None:
             return found
-        pose = self._fitted_pose(scene, template, mesh, found, self._kept_kernels())
+        c = self.config
+        kernels = [*c.ray_fit_kernels, *([c.ray_fit_final_kernel] if c.ray_fit_final_kernel > 0 else [])]
+        pose = self._fitted_pose(scene, template, mesh, found, kernels)  # a pose kept: the last stage too
         if pose is found.scene_from_model:  # not fitted: nothing to verify again
             return found
         fitted = self._verify(scene, template, pose, lenient=found.lenient)
         return fitted if fitted is not None else found
-
-    def _kept_kernels(self) -> list[float]:
-        """The fit of a pose that is kept: ``ray_fit_kernels``, then ``ray_fit_final_kernel``."""
-        c = self.config
-        return [*c.ray_fit_kernels, *([c.ray_fit_final_kernel] if c.ray_fit_final_kernel > 0 else [])]
 
     def _fitted_pose(
         self, scene: PreparedScene, template: PreparedTemplate, mesh: MeshRays, found: Found,
