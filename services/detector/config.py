@@ -244,6 +244,16 @@ class DetectionConfig(_Section):
         description="Turns of a template that move 90% of it within this x diameter of itself are near-symmetries",
     )
     max_alternatives: int = Field(default=4, ge=0, description="Near-symmetric poses tried per kept instance")
+    alternative_round_step_deg: float = Field(
+        default=30.0, ge=0, lt=90,
+        description="About an axis that all quarter turns pass as near-symmetries (a part round but for a small "
+        "feature), the turns this far apart that pass too are tried after those, about the one kept (0: none)",
+    )
+    round_turn_evidence: float = Field(
+        default=3.0, ge=0,
+        description="Where no mesh is fitted along rays, a turn about the round axis replaces the one kept when the "
+        "cluster's points at the refinement voxel lie closer to it by this many standard errors (paired)",
+    )
     alternative_min_coverage: float = Field(
         default=0.8, ge=0, le=1, description="Only instances explaining this share of their cluster try them"
     )

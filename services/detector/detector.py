@@ -42,7 +42,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import threading
-from collections.abc import Callable, Hashable
+from collections.abc import Callable, Hashable, Iterable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
@@ -171,6 +171,7 @@ class PreparedTemplate:
     fine: Cloud | None = field(default=None, repr=False)  # at the refinement voxel, with normals
     cache: dict = field(default_factory=dict, repr=False, compare=False)  # its ICP target pyramid
     alternatives: np.ndarray | None = field(default=None, repr=False)  # (S, 4, 4) near-symmetries
+    round_turns: np.ndarray | None = field(default=None, repr=False)  # (R, 4, 4) about a near-round axis
     # The source mesh (template frame), when there is one: single views' poses are fitted to it
     # along the sensor's rays (rayfit.py).
     mesh_vertices: np.ndarray | None = field(default=None, repr=False)
@@ -315,6 +316,7 @@ class Detector:
         fine_normals[np.einsum("ij,ij->i", fine_normals, reference) < 0] *= -1
         fine = Cloud(fine.points, None, fine_normals)
         alternatives = near_symmetries(cloud.points, tree, c.alternative_factor, c.max_alternatives) if describe else None
+        rounds = round_turns(cloud.points, tree, c.alternative_factor, c.alternative_round_step_deg) if describe else None
         try:
             rests = rest_rotations(cloud.points) if c.cluster_hypotheses else None
         except Exception:  # a flat or degenerate template has no hull: principal axes only
@@ -322,7 +324,7 @@ class Detector:
         return PreparedTemplate(
             name, cloud.points, normals_, cloud.colours, cloud.points[keypoints], normals_[keypoints], frames,
             descriptors, centre, cloud.points.min(axis=0), cloud.points.max(axis=0), diameter, radius,
-            frame_radius, tree, np.sort(sparse), rests, fine, alternatives=alternatives,
+            frame_radius, tree, np.sort(sparse), rests, fine, alternatives=alternatives, round_turns=rounds,
             mesh_vertices=None if mesh is None else np.asarray(mesh[0], dtype=np.float32),
             mesh_triangles=None if mesh is None else np.asarray(mesh[1], dtype=np.int32),
         )  # fmt: skip
@@ -613,54 +615,100 @@ class Detector:
 
     def _with_alternatives(self, scene: PreparedScene, template: PreparedTemplate, found: list[Found]) -> list[Found]:
         """One template's instances settled among themselves, each kept one replaced by the best
-        of its near-symmetric turns (itself refined again among them: the turns are refined on
-        its cluster alone, and a pose from another fit is not weighed against them as it is),
-        and, in a single view with a template mesh, fitted along the sensor's rays."""
+        of its turns (:meth:`_best_turn`), and, in a single view with a template mesh, fitted
+        along the sensor's rays."""
         c = self.config
         kept = self.resolve(found)[: c.max_instances]
-        if template.alternatives is None or not len(template.alternatives):
+        if not any(turns is not None and len(turns) for turns in (template.alternatives, template.round_turns)):
             return [self._fit_along_rays(scene, template, f) for f in kept]
-        mesh = self._ray_mesh(scene, template)
-        # Near-symmetric parts (a face flipped, a quarter turn) fit a noisy view almost as
-        # well: each kept instance's turned poses are refined too and the best explanation stays.
         out = []
         for instance in kept:
             if instance.cluster < 0 or instance.coverage < c.alternative_min_coverage:
                 out.append(self._fit_along_rays(scene, template, instance))  # not one object's cluster: no better twin
-                continue
-            # Refined on the instance's cluster alone: the box around a part in a packed scene
-            # also holds its neighbours, which pull the turned pose off.
-            cluster = self._segments(scene)[instance.cluster]  # the first segments are the clusters
-            turns = []
-            for turn in [np.eye(4), *template.alternatives]:
-                turned = self._refine_on_segment(scene, template, instance.scene_from_model @ turn, cluster)
-                other = self._verify(scene, template, turned)
-                if other is not None and other.cluster == instance.cluster:
-                    turns.append(other)
-            if mesh is None:
-                out.append(max([instance, *turns], key=self._ranked))
-                continue
-            # Each turn fitted along the sensor's rays, the one the depth image fits best stays:
-            # the rays through the cluster that miss a wrong turn, or meet it off their ranges,
-            # and the points seen past it tell it from the part (seeds 0-15 of the bench's twin
-            # scenes, every turn fitted: 9 more parts found than by the choice above, support x
-            # share explained x tightness; 4 more with the points seen past).
-            turns = turns or [instance]
-            poses = [self._fitted_pose(scene, template, mesh, f) for f in turns]
-            points = scene.raw.points[self._raw_members(scene, cluster)]
-            sigma = scene.noise_m * self._noise_factor(scene, template, instance.scene_from_model)
-            costs = [
-                ray_cost(mesh, points, scene.viewpoint, sigma, pose, kernel=c.ray_choice_kernel) * len(points)
-                + self._seen_through(scene, template, mesh, pose, sigma)
-                for pose in poses
-            ]
-            best = max(range(len(turns)), key=lambda i: (not turns[i].lenient, -costs[i]))
-            if c.ray_fit_final_kernel > 0:  # the kept turn's last stage (the choice's fits stop short of it)
-                chosen = dataclasses.replace(turns[best], scene_from_model=poses[best])
-                poses[best] = self._fitted_pose(scene, template, mesh, chosen, [c.ray_fit_final_kernel])
-            fitted = self._verify(scene, template, poses[best], lenient=turns[best].lenient)
-            out.append(fitted if fitted is not None else turns[best])
+            else:
+                out.append(self._best_turn(scene, template, instance))
         return self.resolve(out)
+
+    def _best_turn(self, scene: PreparedScene, template: PreparedTemplate, instance: Found) -> Found:
+        """The best explanation of an instance's cluster among its near-symmetric turns (itself
+        refined again among them: the turns are refined on its cluster alone, and a pose from
+        another fit is not weighed against them as it is), then among the kept one's turns
+        about a near-round axis (``round_turns``); fitted along the sensor's rays where the
+        template has a mesh.
+
+        Near-symmetric parts (a face flipped, a quarter turn) fit a noisy view almost as well.
+        The turns about a round axis come second, about the turn kept: weighed with a flip's
+        turns too, one of those many would now and then outscore the right one by chance (a
+        flipped T-LESS part 30 in the twin's fused scan 3, by 1 %).
+        """
+        c = self.config
+        alternatives = np.zeros((0, 4, 4)) if template.alternatives is None else template.alternatives
+        rounds = np.zeros((0, 4, 4)) if template.round_turns is None else template.round_turns
+        # Refined on the instance's cluster alone: the box around a part in a packed scene also
+        # holds its neighbours, which pull the turned pose off.
+        cluster = self._segments(scene)[instance.cluster]  # the first segments are the clusters
+
+        def turned(start: Found, turns: Iterable[np.ndarray]) -> list[Found]:
+            """``start`` turned by each turn, refined and verified: those still on its cluster."""
+            held = []
+            for turn in turns:
+                pose = self._refine_on_segment(scene, template, start.scene_from_model @ turn, cluster)
+                other = self._verify(scene, template, pose)
+                if other is not None and other.cluster == instance.cluster:
+                    held.append(other)
+            return held
+
+        mesh = self._ray_mesh(scene, template)
+        if mesh is None:
+            best = max([instance, *turned(instance, [np.eye(4), *alternatives])], key=self._ranked)
+            if not len(rounds):
+                return best
+            # Turns about the round axis differ by a small feature only, which the working
+            # voxels' support and RMSE do not see (T-LESS part 13, complete scans at 0.5 mm of
+            # noise: 0.52 mm on the refinement's points for the right turn, 0.66-0.74 for the
+            # others, while the choice above ranked one 118 degrees off first). A turn replaces
+            # the one kept only where its points lie closer by ``round_turn_evidence`` standard
+            # errors: under a fused scan's noise the turns of T-LESS part 30 all lie 1.98-1.99 mm
+            # off, and the least of those, 0.1 % below the kept turn's, was 23 degrees off.
+            members = self._raw_members(scene, cluster)
+            kept = self._surface_residuals(scene, template, best, members)
+            for other in turned(best, rounds):
+                residuals = self._surface_residuals(scene, template, other, members)
+                gain = kept - residuals
+                if (other.lenient <= best.lenient and len(gain) > 1
+                        and gain.mean() > c.round_turn_evidence * gain.std() / np.sqrt(len(gain))):  # fmt: skip
+                    best, kept = other, residuals
+            return best
+        # Each turn fitted along the sensor's rays, the one the depth image fits best stays: the
+        # rays through the cluster that miss a wrong turn, or meet it off their ranges, and the
+        # points seen past it tell it from the part (seeds 0-15 of the bench's twin scenes, every
+        # turn fitted: 9 more parts found than by the choice above, support x share explained x
+        # tightness; 4 more with the points seen past).
+        points = scene.raw.points[self._raw_members(scene, cluster)]
+        sigma = scene.noise_m * self._noise_factor(scene, template, instance.scene_from_model)
+
+        def weighed(turns: list[Found]) -> list[tuple[Found, np.ndarray, float]]:
+            """Each turn with its pose fitted along the rays and what that pose costs."""
+            options = []
+            for f in turns:
+                pose = self._fitted_pose(scene, template, mesh, f)
+                cost = ray_cost(mesh, points, scene.viewpoint, sigma, pose, kernel=c.ray_choice_kernel)
+                through = self._seen_through(scene, template, mesh, pose, sigma)
+                options.append((f, pose, cost * len(points) + through))
+            return options
+
+        def ranked(option: tuple[Found, np.ndarray, float]) -> tuple[bool, float]:
+            return not option[0].lenient, -option[2]
+
+        best = max(weighed(turned(instance, [np.eye(4), *alternatives]) or [instance]), key=ranked)
+        if len(rounds):
+            best = max([best, *weighed(turned(best[0], rounds))], key=ranked)
+        chosen, pose, _ = best
+        if c.ray_fit_final_kernel > 0:  # the kept turn's last stage (the choice's fits stop short of it)
+            kept = dataclasses.replace(chosen, scene_from_model=pose)
+            pose = self._fitted_pose(scene, template, mesh, kept, [c.ray_fit_final_kernel])
+        fitted = self._verify(scene, template, pose, lenient=chosen.lenient)
+        return fitted if fitted is not None else chosen
 
     def _hough_coarse(
         self, scene: PreparedScene, template: PreparedTemplate, *, from_colour: bool | None = None
@@ -1398,6 +1446,19 @@ class Detector:
         met, _ = mesh.cast(pose[:3, :3].T @ (scene.viewpoint - pose[:3, 3]), directions @ pose[:3, :3])
         return int(np.count_nonzero(met < ranges[near] - self.config.ray_choice_kernel * sigma_m))
 
+    def _surface_residuals(
+        self, scene: PreparedScene, template: PreparedTemplate, found: Found, members: np.ndarray
+    ) -> np.ndarray:
+        """How far each refinement-resolution scene point of ``members`` (a cluster's) lies off
+        the posed template there: its squared point-to-plane distance to its nearest fine
+        point, at most ``inlier_m`` squared."""
+        pose = found.scene_from_model
+        local = transform_points(np.linalg.inv(pose), scene.raw.points[members])
+        _, nearest = self._fine_tree(template).query(local, workers=1)
+        fine = self._fine(template)
+        off = np.einsum("ij,ij->i", local - fine.points[nearest], fine.normals[nearest])
+        return np.minimum(off**2, self.config.inlier_m**2)
+
     def _fit_along_rays(self, scene: PreparedScene, template: PreparedTemplate, found: Found) -> Found:
         """``found`` with its pose fitted to a single view's depth along the sensor's rays
         (rayfit.py) where the template has a mesh; kept as it is where the fitted pose is not
@@ -1609,26 +1670,73 @@ def near_symmetries(points: np.ndarray, tree: cKDTree, factor: float, count: int
     if count == 0 or factor <= 0 or len(points) < 10:
         return np.zeros((0, 4, 4))
     centre = points.mean(axis=0)
-    local = points - centre
-    _, principal = np.linalg.eigh(local.T @ local)
     diameter = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
     turns, spread = [], []
-    for axis in [principal[:, i] for i in range(3)] + list(np.eye(3)):
-        k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    for axis in _turn_axes(points):
         for angle in (0.5 * np.pi, np.pi, 1.5 * np.pi):
-            rotation = np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+            rotation = _rotation_about(axis, angle)
             if any(np.trace(rotation.T @ r) > 1 + 2 * np.cos(np.radians(10)) for r in turns):
                 continue
-            d, _ = tree.query(local @ rotation.T + centre, distance_upper_bound=2 * factor * diameter, workers=1)
-            q = float(np.quantile(np.minimum(d, 1.0), 0.9))
+            q = _turn_spread(points, centre, tree, rotation, 2 * factor * diameter)
             if q < factor * diameter:
                 turns.append(rotation)
                 spread.append(q)
-    out = np.tile(np.eye(4), (len(turns), 1, 1))
-    for i, rotation in enumerate(turns):
+    return _turns_through(centre, [turns[i] for i in np.argsort(spread, kind="stable")][:count])
+
+
+def round_turns(points: np.ndarray, tree: cKDTree, factor: float, step_deg: float) -> np.ndarray:
+    """Model-frame turns ``(R, 4, 4)`` every ``step_deg`` about a near-round axis, through the
+    centroid, that pass :func:`near_symmetries`' test (quarter turns left out: those are its).
+
+    The axis is the first (principal axes, then the model's own) about which all three quarter
+    turns pass that test: a part round but for a small feature (a key, a slot, a notch in its
+    rim) fits a noisy scan about as well turned by any angle about it, and a refinement from a
+    quarter turn off does not turn it as far as the feature sets it (T-LESS part 13: 2 mm of
+    slots inside a 4 cm cylinder).
+    """
+    if step_deg <= 0 or factor <= 0 or len(points) < 10:
+        return np.zeros((0, 4, 4))
+    centre = points.mean(axis=0)
+    diameter = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+
+    def passes(rotation: np.ndarray) -> bool:
+        return _turn_spread(points, centre, tree, rotation, 2 * factor * diameter) < factor * diameter
+
+    for axis in _turn_axes(points):
+        if all(passes(_rotation_about(axis, angle)) for angle in (0.5 * np.pi, np.pi, 1.5 * np.pi)):
+            angles = np.radians(np.arange(step_deg, 360.0 - 1e-6, step_deg))
+            turns = [_rotation_about(axis, a) for a in angles if abs(np.sin(2 * a)) > 1e-6]  # not quarter turns
+            return _turns_through(centre, [r for r in turns if passes(r)])
+    return np.zeros((0, 4, 4))
+
+
+def _turn_axes(points: np.ndarray) -> list[np.ndarray]:
+    """The axes near-symmetries are looked for about: the principal axes, then the model's own."""
+    local = points - points.mean(axis=0)
+    _, principal = np.linalg.eigh(local.T @ local)
+    return [principal[:, i] for i in range(3)] + list(np.eye(3))
+
+
+def _rotation_about(axis: np.ndarray, angle: float) -> np.ndarray:
+    """The rotation by ``angle`` (radians) about the unit ``axis`` (Rodrigues)."""
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+
+
+def _turn_spread(points: np.ndarray, centre: np.ndarray, tree: cKDTree, rotation: np.ndarray, reach: float) -> float:
+    """How far the template turned about its centroid lies from itself: the 90% quantile of
+    its points' distances to it (searched up to ``reach``)."""
+    d, _ = tree.query((points - centre) @ rotation.T + centre, distance_upper_bound=reach, workers=1)
+    return float(np.quantile(np.minimum(d, 1.0), 0.9))
+
+
+def _turns_through(centre: np.ndarray, rotations: list[np.ndarray]) -> np.ndarray:
+    """The rotations as ``(S, 4, 4)`` turns about ``centre``."""
+    out = np.tile(np.eye(4), (len(rotations), 1, 1))
+    for i, rotation in enumerate(rotations):
         out[i, :3, :3] = rotation
         out[i, :3, 3] = centre - rotation @ centre
-    return out[np.argsort(spread, kind="stable")][:count]
+    return out
 
 
 def _centre_shift(before: np.ndarray, after: np.ndarray, template: PreparedTemplate) -> float:

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from telepick.detector.clusters import axis_rotations
 from telepick.objectdb.segment import euclidean_clusters
@@ -68,6 +69,34 @@ def test_near_symmetries_of_a_box_are_its_half_turns() -> None:
     assert len(turns) == 3
     assert np.allclose(angles, 180.0, atol=1.0)
     assert np.allclose(turns[:, :3, 3], 0.0, atol=2e-3)  # about the centre
+
+
+def test_round_turns_are_every_step_about_a_near_round_axis(box_surface: Callable) -> None:
+    """A 4 cm cylinder with a 3 mm key on its rim fits itself turned by any angle about its
+    axis but for the key: the turns every 30 degrees about that axis, through the centroid,
+    less the quarter turns (near_symmetries' own). A box has no round axis."""
+    from scipy.spatial import cKDTree
+
+    from telepick.detector.detector import round_turns
+
+    rng = np.random.default_rng(0)
+    angle, height = rng.uniform(0, 2 * np.pi, 8000), rng.uniform(-0.02, 0.02, 8000)
+    side = np.c_[0.02 * np.cos(angle), 0.02 * np.sin(angle), height]
+    radius, turn = 0.02 * np.sqrt(rng.uniform(0, 1, 4000)), rng.uniform(0, 2 * np.pi, 4000)
+    caps = np.c_[radius * np.cos(turn), radius * np.sin(turn), np.where(rng.uniform(size=4000) < 0.5, -0.02, 0.02)]
+    key = rng.uniform([0.02, -0.0015, -0.0015], [0.023, 0.0015, 0.0015], (300, 3))
+    points = np.r_[side, caps, key] + [0.1, 0.0, 0.0]  # off the origin: turns through the centroid
+    turns = round_turns(points, cKDTree(points), 0.05, 30.0)
+    assert len(turns) == 8
+    axes = [Rotation.from_matrix(t[:3, :3]).as_rotvec() for t in turns]
+    assert all(abs(a[2]) > np.cos(np.radians(2)) * np.linalg.norm(a) for a in axes)  # about z (its principal axis)
+    degrees = sorted(round(np.degrees(np.linalg.norm(a) * np.sign(a[2])) % 360) for a in axes)
+    assert degrees == [30, 60, 120, 150, 210, 240, 300, 330]
+    centre = points.mean(axis=0)
+    assert np.allclose(np.einsum("sij,j->si", turns[:, :3, :3], centre) + turns[:, :3, 3], centre)
+    assert len(round_turns(points, cKDTree(points), 0.05, 0.0)) == 0
+    box, _ = box_surface(np.array([0.08, 0.05, 0.03]), 0.002)
+    assert len(round_turns(box, cKDTree(box), 0.05, 30.0)) == 0
 
 
 def test_the_pose_that_fits_the_cluster_best_stays_however_the_view_ranks_it(box_surface: Callable) -> None:

@@ -91,3 +91,37 @@ def test_a_request_of_small_parts_works_at_a_finer_voxel() -> None:
     assert config.for_parts([]) is config and config.for_parts([float("inf")]) is config
     assert DetectionConfig(part_voxels=0).for_parts([0.02]).voxel_m == 0.004
     assert DetectionConfig(voxel_m=0.002).for_parts([0.02]).voxel_m == 0.002  # never coarser than asked
+
+
+@pytest.mark.parametrize("seed", [3, 8, 11])
+def test_detect_sets_a_part_round_but_for_its_slots_at_its_own_turn(
+    tmp_path: Path, shared_data: Path, seed: int
+) -> None:
+    """T-LESS part 13 (a 4 cm cylinder whose 2 mm slots alone set its turn about its axis),
+    a complete scan of it at 0.5 mm of noise, millimetre files: found at its own turn about the
+    axis, not one of those the support at the working voxel ranks about as high (the turns of
+    ``alternative_round_step_deg``, chosen on the refinement's points; without them these
+    seeds' poses came out 145, 65 and 149 degrees off)."""
+    from scipy.spatial.transform import Rotation
+
+    from telepick.detector.bench import _closest_symmetric, _errors, symmetries
+    from telepick.detector.offline import detect_files
+    from telepick.objectdb.files import sample_surface
+
+    o3d = pytest.importorskip("open3d")
+    stl = shared_data / "object_meshes" / "tless" / "obj_13.stl"
+    vertices, triangles = read_mesh(stl)  # millimetres
+    truth = np.eye(4)
+    truth[:3, :3] = Rotation.random(random_state=seed).as_matrix()
+    truth[:3, 3] = [20.0, -10.0, 400.0]
+    points, _, _ = sample_surface(vertices, triangles, count=6000, seed=seed)
+    points = points @ truth[:3, :3].T + truth[:3, 3] + np.random.default_rng(seed).normal(0, 0.5, points.shape)
+    scene = tmp_path / "scan.ply"
+    o3d.io.write_point_cloud(str(scene), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)))
+    [found] = detect_files(scene, [("obj_13", stl)])["detections"]
+    pose = np.asarray(found["pose"])
+    pose[:3, 3] *= 0.001  # in metres, as the bench's symmetries are
+    truth[:3, 3] *= 0.001
+    nearest = _closest_symmetric(pose, truth, vertices * 0.001, symmetries(vertices * 0.001, triangles))
+    translation_m, rotation_deg = _errors(pose, nearest)
+    assert rotation_deg < 3.0 and translation_m < 0.002, (rotation_deg, translation_m)
