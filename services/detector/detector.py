@@ -619,22 +619,27 @@ class Detector:
         along the sensor's rays."""
         c = self.config
         kept = self.resolve(found)[: c.max_instances]
-        if not any(turns is not None and len(turns) for turns in (template.alternatives, template.round_turns)):
+        alternatives = np.zeros((0, 4, 4)) if template.alternatives is None else template.alternatives
+        rounds = np.zeros((0, 4, 4)) if template.round_turns is None else template.round_turns
+        if not len(alternatives) and not len(rounds):
             return [self._fit_along_rays(scene, template, f) for f in kept]
         out = []
         for instance in kept:
             if instance.cluster < 0 or instance.coverage < c.alternative_min_coverage:
                 out.append(self._fit_along_rays(scene, template, instance))  # not one object's cluster: no better twin
             else:
-                out.append(self._best_turn(scene, template, instance))
+                out.append(self._best_turn(scene, template, instance, alternatives, rounds))
         return self.resolve(out)
 
-    def _best_turn(self, scene: PreparedScene, template: PreparedTemplate, instance: Found) -> Found:
+    def _best_turn(
+        self, scene: PreparedScene, template: PreparedTemplate, instance: Found, alternatives: np.ndarray,
+        rounds: np.ndarray,
+    ) -> Found:
         """The best explanation of an instance's cluster among its near-symmetric turns (itself
         refined again among them: the turns are refined on its cluster alone, and a pose from
         another fit is not weighed against them as it is), then among the kept one's turns
-        about a near-round axis (``round_turns``); fitted along the sensor's rays where the
-        template has a mesh.
+        about a near-round axis (``rounds``, the template's ``round_turns``); fitted along the
+        sensor's rays where the template has a mesh.
 
         Near-symmetric parts (a face flipped, a quarter turn) fit a noisy view almost as well.
         The turns about a round axis come second, about the turn kept: weighed with a flip's
@@ -642,8 +647,6 @@ class Detector:
         flipped T-LESS part 30 in the twin's fused scan 3, by 1 %).
         """
         c = self.config
-        alternatives = np.zeros((0, 4, 4)) if template.alternatives is None else template.alternatives
-        rounds = np.zeros((0, 4, 4)) if template.round_turns is None else template.round_turns
         # Refined on the instance's cluster alone: the box around a part in a packed scene also
         # holds its neighbours, which pull the turned pose off.
         cluster = self._segments(scene)[instance.cluster]  # the first segments are the clusters
