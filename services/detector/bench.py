@@ -16,7 +16,10 @@ ships (made up per scene by :func:`~telepick.detector.scenes.unseen_parts`), det
 ``telepick detect`` does it: the scene (bare points) and the five parts written to PLY files and
 read back by ``detect_files`` (units inferred, templates prepared anew: its ``time_s``), every
 part a template in every scene; and timed again with the templates in its cache, as the CLI's
-later runs on the same templates find them (``seconds_per_scene_cached``).
+later runs on the same templates find them (``seconds_per_scene_cached``). ``--parts FILE...``
+makes those scenes of the user's own meshes instead (:func:`read_parts`; five drawn per scene by
+its seed, all of them when fewer, so a template may have several instances): the issue's check
+("meshes the detector was not tuned on") on whatever meshes one has.
 
 The per-scene times are one detector's, on ``DetectionConfig.workers`` threads (default 2).
 The scale-out runs its instances with ``workers=1`` each (one instance per core, as it is
@@ -31,11 +34,13 @@ import itertools
 import json
 import logging
 import time
+from collections.abc import Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
+from telepick.errors import InputError
 from telepick.objectdb.files import LoadedModel, load_model
 from telepick.robot.assets import asset_path, object_catalogue, read_mesh
 from telepick.transforms import rotation_angle_deg
@@ -43,13 +48,13 @@ from telepick.transforms import rotation_angle_deg
 from .config import DetectionConfig, part_diameter
 from .detector import Detector
 from .keypoints import iss_keypoints
-from .offline import detect_files
+from .offline import detect_files, file_scale
 from .scenes import TwinScene, make_scene, unseen_parts
 from .sharing import deal
 from .surface import downsample
 from .template_cache import TemplateCache
 
-__all__ = ["baseline_detect", "bench_scene", "mssd", "run_bench", "score", "symmetries", "unseen_scene", "write_parts"]
+__all__ = ["baseline_detect", "bench_scene", "mssd", "read_parts", "run_bench", "score", "symmetries", "unseen_scene", "write_parts"]
 
 log = logging.getLogger("telepick.detector")
 
@@ -314,7 +319,13 @@ def _detect_share(args: tuple) -> float:
     return time.process_time() - start
 
 
-def run_bench(*, as_json: bool = False, scenes: int = 4, instances: int = 1, baseline: bool = True, unseen: int = 0) -> int:
+def run_bench(
+    *, as_json: bool = False, scenes: int = 4, instances: int = 1, baseline: bool = True, unseen: int = 0,
+    parts: Sequence[Path | str] = (), parts_scale: float | None = None,
+) -> int:
+    """The bench (module doc); ``parts``: mesh files the unseen scenes are made of instead of
+    made-up parts (``unseen`` of each kind; read first, so that a bad file fails at once)."""
+    pool = read_parts(parts, scale=parts_scale) if parts else None
     catalogue = object_catalogue()
     meshes = {name: read_mesh(asset_path(path))[0] for name, path in catalogue.items()}
     syms = {name: symmetries(*read_mesh(asset_path(path))) for name, path in catalogue.items()}
@@ -384,21 +395,23 @@ def run_bench(*, as_json: bool = False, scenes: int = 4, instances: int = 1, bas
                             "workers_per_instance": SCALE_OUT_WORKERS, "runs": runs, "cpu_seconds": cpu_s, "cpu_speed_up": cpu_s[1] / cpu_s[instances],
                             "shares": [sorted(s) for s in deal(names, [f"{i:03d}" for i in range(instances)], costs).values()]}
     if unseen:
-        out["unseen"] = _unseen(unseen, baseline)
+        out["unseen"] = _unseen(unseen, baseline, pool) | ({"parts": sorted(pool)} if pool else {})
     if as_json:
         print(json.dumps(out, indent=1))
         return 0
-    _print_methods(summary)
-    print("Table 1 (keypoints): scene model | model pts scene pts | Harris-3D model scene | ISS model scene")
-    for r in table1:
-        print(f"  {r['scene']:<6} {r['model']:<14} | {r['model_points']:>6} {r['scene_points']:>7} | "
-              f"{r['model_harris3d']:>6} {r['scene_harris3d']:>6} | {r['model_iss']:>6} {r['scene_iss']:>6}")
-    print("Occlusion (every scene): method bucket | objects recall | detections precision")
-    _print_occlusion(out["occlusion"])
+    if summary:  # (--scenes 0: only the scale-out or the unseen scenes)
+        _print_methods(summary)
+        print("Table 1 (keypoints): scene model | model pts scene pts | Harris-3D model scene | ISS model scene")
+        for r in table1:
+            print(f"  {r['scene']:<6} {r['model']:<14} | {r['model_points']:>6} {r['scene_points']:>7} | "
+                  f"{r['model_harris3d']:>6} {r['scene_harris3d']:>6} | {r['model_iss']:>6} {r['scene_iss']:>6}")
+        print("Occlusion (every scene): method bucket | objects recall | detections precision")
+        _print_occlusion(out["occlusion"])
     if "scale_out" in out:
         print(f"scale-out: {out['scale_out']}")
     if "unseen" in out:
-        print("Unseen parts (telepick detect on PLY files, 5 templates per scene):")
+        which = f"the given parts ({', '.join(out['unseen']['parts'])})" if pool else "unseen parts"
+        print(f"Scenes of {which} (telepick detect on PLY files, up to {PARTS_PER_SCENE} templates per scene):")
         _print_methods(out["unseen"]["methods"])
         cached = {k: s["seconds_per_scene_cached"] for k, s in out["unseen"]["methods"].items() if "seconds_per_scene_cached" in s}
         print("  s/scene with the templates cached (the CLI's later runs): "
@@ -427,17 +440,28 @@ def _print_occlusion(occlusion: dict[str, dict]) -> None:
 UNSEEN_SEED = 7000  # the parts' seeds: apart from the scenes' own
 
 
+PARTS_PER_SCENE = 5
+
+
 def unseen_scene(
-    kind: str, seed: int, folder: Path | str, *, cache: TemplateCache | None = None
+    kind: str, seed: int, folder: Path | str, *, cache: TemplateCache | None = None,
+    pool: Mapping[str, tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> tuple[TwinScene, dict, dict[str, str], dict]:
-    """One scene of made-up parts detected from files (``kind``: view, fused or cluttered, as
-    the twin's): ``(scene, parts, part files, the JSON of detect_files)``. The five parts (name
-    -> vertices, triangles) are written to PLY meshes and the scene to a PLY of points and
-    colours (no normals) in ``folder`` (:func:`_scene_file`); ``cache``: detect_files' template
-    cache (None: the templates are prepared and not kept)."""
+    """One scene of parts the detector has not been tuned on, detected from files (``kind``:
+    view, fused or cluttered, as the twin's): ``(scene, parts, part files, the JSON of
+    detect_files)``. The five parts (name -> vertices, triangles) are made up by the seed, or
+    drawn by it from ``pool`` (the user's meshes: :func:`read_parts`; all of them when fewer);
+    they are written to PLY meshes and the scene to a PLY of points and colours (no normals) in
+    ``folder`` (:func:`_scene_file`); ``cache``: detect_files' template cache (None: the
+    templates are prepared and not kept)."""
     import open3d as o3d
 
-    parts = unseen_parts(UNSEEN_SEED + seed)
+    if pool is None:
+        parts = unseen_parts(UNSEEN_SEED + seed, count=PARTS_PER_SCENE)
+    else:
+        names = sorted(pool)
+        drawn = np.random.default_rng(UNSEEN_SEED + seed).choice(len(names), min(PARTS_PER_SCENE, len(names)), replace=False)
+        parts = {names[i]: pool[names[i]] for i in sorted(drawn)}
     files = write_parts(parts, folder)
     scene = bench_scene(kind, seed, meshes=parts)
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.points))
@@ -445,6 +469,30 @@ def unseen_scene(
     scene_file = _scene_file(folder, kind, seed)
     o3d.io.write_point_cloud(scene_file, cloud)
     return scene, parts, files, detect_files(scene_file, sorted(files.items()), cache=cache)
+
+
+def read_parts(files: Sequence[Path | str], *, scale: float | None = None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The user's meshes (PLY/STL/OBJ) for scenes of them: file stem -> (vertices in metres,
+    triangles), each file's frame kept (a detection's pose is of the file as given). ``scale``:
+    metres per file unit; None infers it as ``telepick detect`` does (:func:`file_scale`:
+    millimetres when a part is over 5 units across). InputError for a file that cannot be read,
+    holds no triangles (a cloud: the twin renders meshes), or shares its stem with another."""
+    if not files:
+        raise InputError("give at least one part's mesh")
+    meshes: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for file in files:
+        name = Path(file).stem
+        if name in meshes:
+            raise InputError(f"two parts are named {name!r} (the files' stems name them): rename one")
+        mesh = load_model(file, sample_count=1).mesh
+        if mesh is None:
+            raise InputError(f"{file} holds no triangles: scenes are rendered from meshes (PLY/STL/OBJ)")
+        meshes[name] = (np.asarray(mesh[0], dtype=np.float64), np.asarray(mesh[1], dtype=np.int32))
+    if scale is None:
+        scale = file_scale([np.ptp(v, axis=0) for v, _ in meshes.values()])
+    elif scale <= 0:
+        raise InputError(f"scale must be positive, got {scale}")
+    return {name: (v * scale, t) for name, (v, t) in meshes.items()}
 
 
 def write_parts(parts: dict[str, tuple[np.ndarray, np.ndarray]], folder: Path | str) -> dict[str, str]:
@@ -463,8 +511,9 @@ def _scene_file(folder: Path | str, kind: str, seed: int) -> str:
     return f"{folder}/scene_{kind}_{seed}.ply"
 
 
-def _unseen(scenes: int, baseline: bool) -> dict:
-    """Recall, precision, errors and ``telepick detect``'s time on scenes of made-up parts."""
+def _unseen(scenes: int, baseline: bool, pool: Mapping[str, tuple[np.ndarray, np.ndarray]] | None = None) -> dict:
+    """Recall, precision, errors and ``telepick detect``'s time on scenes of made-up parts (of
+    ``pool``'s when given: :func:`unseen_scene`)."""
     import tempfile
 
     rows: dict[str, dict] = {}
@@ -476,7 +525,7 @@ def _unseen(scenes: int, baseline: bool) -> dict:
         part_syms: dict[str, np.ndarray] = {}  # a seed's scenes of each kind hold the same parts
         for kind in ("view", "fused", "cluttered"):
             for seed in range(scenes):
-                scene, parts, files, answer = unseen_scene(kind, seed, tmp, cache=cache)
+                scene, parts, files, answer = unseen_scene(kind, seed, tmp, cache=cache, pool=pool)
                 again = detect_files(_scene_file(tmp, kind, seed), sorted(files.items()), cache=cache)
                 if [(d["name"], d["pose"]) for d in again["detections"]] != [(d["name"], d["pose"]) for d in answer["detections"]]:
                     log.warning("unseen %s %d: the cached templates found other poses than the prepared ones", kind, seed)

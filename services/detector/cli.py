@@ -49,7 +49,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     from .bench import run_bench
 
     return run_bench(
-        as_json=args.json, scenes=args.scenes, instances=args.instances, baseline=not args.no_baseline, unseen=args.unseen
+        as_json=args.json, scenes=args.scenes, instances=args.instances, baseline=not args.no_baseline,
+        unseen=args.unseen or (args.scenes if args.parts else 0), parts=args.parts or (), parts_scale=args.parts_scale,
     )
 
 
@@ -80,4 +81,9 @@ def add_benchmarks(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-baseline", action="store_true", help="skip the Open3D baseline")
     p.add_argument("--unseen", type=int, default=0, metavar="N",
                    help="also N single views, fused scans and cluttered views of made-up parts, detected from PLY files as telepick detect does")
+    p.add_argument("--parts", type=Path, nargs="+", metavar="FILE",
+                   help="meshes (PLY/STL/OBJ) the --unseen scenes are made of instead (five per scene, drawn by its seed; "
+                   "N defaults to --scenes), each named by its file's stem")
+    p.add_argument("--parts-scale", type=float, metavar="M",
+                   help="metres per unit of the --parts files (default: millimetres when a part is over 5 units across, else metres)")
     p.set_defaults(func=_cmd_bench)

@@ -5,12 +5,15 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
+from telepick.cli import main
 from telepick.detector.bench import (
     _closest_symmetric,
     _errors,
     mssd,
+    read_parts,
     score,
     symmetries,
     unseen_scene,
@@ -18,6 +21,7 @@ from telepick.detector.bench import (
 )
 from telepick.detector.config import part_diameter
 from telepick.detector.scenes import unseen_parts
+from telepick.errors import InputError
 from telepick.robot.assets import object_catalogue
 
 
@@ -84,6 +88,59 @@ def test_detect_fits_made_up_parts_along_the_rays_of_the_files_pixel_grid(tmp_pa
     (pose,) = [p for n, p in found if n == name]
     rotation = _errors(pose, _closest_symmetric(pose, truth, parts[name][0], syms[name]))[1]
     assert rotation < 4.5, rotation
+
+
+def test_the_benchs_parts_are_read_in_the_units_detect_infers_and_refused_when_unrenderable(
+    tmp_path: Path, shared_data: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--parts``: T-LESS meshes (millimetres) come out in metres, named by their stems, their
+    frames kept; ``--parts-scale`` overrides the units; a cloud, a missing file and two files of
+    one stem are refused before any scene is made."""
+    import open3d as o3d
+
+    from telepick.objectdb.files import load_model
+
+    tless = shared_data / "object_meshes" / "tless"
+    files = [tless / "obj_07.stl", tless / "obj_10.stl"]
+    pool = read_parts(files)
+    assert sorted(pool) == ["obj_07", "obj_10"]
+    for file in files:
+        vertices, triangles = pool[file.stem]
+        source = load_model(file, sample_count=1).mesh
+        assert np.allclose(vertices, source[0] * 0.001, atol=1e-9) and np.array_equal(triangles, source[1])
+        assert 0.05 < part_diameter(vertices) < 0.15
+    doubled = read_parts(files, scale=0.002)
+    assert np.allclose(doubled["obj_07"][0], 2 * pool["obj_07"][0])
+
+    cloud = tmp_path / "cloud.ply"
+    o3d.io.write_point_cloud(str(cloud), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pool["obj_07"][0])))
+    twin = tmp_path / "obj_07.stl"
+    twin.write_bytes(files[0].read_bytes())
+    for bad, reason in (
+        ([cloud], "no triangles"),
+        ([tmp_path / "missing.stl"], "no such file"),
+        ([files[0], twin], "two parts are named 'obj_07'"),
+    ):
+        with pytest.raises(InputError, match=reason):
+            read_parts(bad)
+    # The bench reads them before any scene: a bad one fails at once, with the reason.
+    assert main(["bench", "detection", "--scenes", "2", "--no-baseline", "--parts", str(files[0]), str(cloud)]) == 2
+    assert "no triangles" in capsys.readouterr().err
+
+
+def test_scenes_of_given_meshes_hold_only_them_and_find_every_instance(tmp_path: Path, shared_data: Path) -> None:
+    """``--parts`` with two T-LESS parts nothing was tuned on: a single view of two of each is
+    drawn from them alone, and ``telepick detect``'s path finds all four where they lie."""
+    tless = shared_data / "object_meshes" / "tless"
+    pool = read_parts([tless / "obj_07.stl", tless / "obj_10.stl"])
+    scene, parts, files, answer = unseen_scene("view", 1, tmp_path, pool=pool)
+    assert sorted(parts) == sorted(files) == sorted(pool)
+    assert all(np.array_equal(parts[n][0], pool[n][0]) for n in parts)
+    assert sorted(o.name for o in scene.objects) == ["obj_07", "obj_07", "obj_10", "obj_10"]
+    found = [(d["name"], np.asarray(d["pose"])) for d in answer["detections"]]
+    syms = {name: symmetries(v, t) for name, (v, t) in parts.items()}
+    result = score(scene, found, {n: v for n, (v, _) in parts.items()}, syms)
+    assert result["correct"] == result["truth"] == result["detections"] == 4, answer
 
 
 def test_detect_finds_a_flat_part_lying_in_the_supports_noisy_band(tmp_path: Path) -> None:
