@@ -441,6 +441,7 @@ UNSEEN_SEED = 7000  # the parts' seeds: apart from the scenes' own
 
 
 PARTS_PER_SCENE = 5
+PART_RANGE_M = (0.01, 0.3)  # what the twin's table and sensor take (its scenes crop 25 cm above the table)
 
 
 def unseen_scene(
@@ -487,11 +488,20 @@ def read_parts(files: Sequence[Path | str], *, scale: float | None = None) -> di
         mesh = load_model(file, sample_count=1).mesh
         if mesh is None:
             raise InputError(f"{file} holds no triangles: scenes are rendered from meshes (PLY/STL/OBJ)")
+        if not np.isfinite(mesh[0]).all():
+            raise InputError(f"{file} holds non-finite vertices")
         meshes[name] = (np.asarray(mesh[0], dtype=np.float64), np.asarray(mesh[1], dtype=np.int32))
     if scale is None:
         scale = file_scale([np.ptp(v, axis=0) for v, _ in meshes.values()])
     elif scale <= 0:
         raise InputError(f"scale must be positive, got {scale}")
+    for name, (vertices, _) in meshes.items():
+        across = part_diameter(vertices) * scale
+        if not PART_RANGE_M[0] <= across <= PART_RANGE_M[1]:
+            raise InputError(
+                f"part {name!r} is {across:.3g} m across at {scale:g} m per unit: the twin's table takes parts of "
+                f"{PART_RANGE_M[0]:g}-{PART_RANGE_M[1]:g} m (files in other units: --parts-scale)"
+            )
     return {name: (v * scale, t) for name, (v, t) in meshes.items()}
 
 

@@ -120,9 +120,10 @@ def test_the_benchs_parts_are_read_in_the_units_detect_infers_and_refused_when_u
         ([cloud], "no triangles"),
         ([tmp_path / "missing.stl"], "no such file"),
         ([files[0], twin], "two parts are named 'obj_07'"),
+        ([files[0]], "the twin.s table takes parts of 0.01-0.3 m"),  # at a scale given wrongly
     ):
         with pytest.raises(InputError, match=reason):
-            read_parts(bad)
+            read_parts(bad, scale=1e-6 if "table" in reason else None)
     # The bench reads them before any scene: a bad one fails at once, with the reason.
     assert main(["bench", "detection", "--scenes", "2", "--no-baseline", "--parts", str(files[0]), str(cloud)]) == 2
     assert "no triangles" in capsys.readouterr().err
