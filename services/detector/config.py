@@ -369,6 +369,17 @@ class DetectionConfig(_Section):
         "parts, whose shells are 20-57 % thin walls: a start turned wrongly loses its true front); at 3 mm of "
         "noise the batched ICP's last 5 mm pairing leaves 10-15 % of a true fit's points unpaired",
     )
+    fused_top_faces: bool = Field(
+        default=True,
+        description="Scenes of no one known sensor (fused scans) with a support: each instance kept is refined once "
+        "more on its cluster leaving out the model's faces turned down towards the support (beyond "
+        "sensor_side_slack), which no sensor above it saw (twin's fused scans, seeds 0-15: 1.76 -> 1.36 deg, "
+        "0.77 -> 0.66 mm)",
+    )
+    top_faces_min_score: float = Field(
+        default=0.9, ge=0,
+        description="... the refined pose kept where its score is at least this share of the one it replaces",
+    )
     cluster_refine_iterations: int = Field(default=20, ge=1, description="Iterations per stage")
     cluster_refine_max_shift: float = Field(
         default=0.15, gt=0,

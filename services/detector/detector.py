@@ -616,20 +616,49 @@ class Detector:
     def _with_alternatives(self, scene: PreparedScene, template: PreparedTemplate, found: list[Found]) -> list[Found]:
         """One template's instances settled among themselves, each kept one replaced by the best
         of its turns (:meth:`_best_turn`), and, in a single view with a template mesh, fitted
-        along the sensor's rays."""
+        along the sensor's rays (with no one sensor known, polished on its cluster: :meth:`_polished`)."""
         c = self.config
         kept = self.resolve(found)[: c.max_instances]
         alternatives = np.zeros((0, 4, 4)) if template.alternatives is None else template.alternatives
         rounds = np.zeros((0, 4, 4)) if template.round_turns is None else template.round_turns
         if not len(alternatives) and not len(rounds):
-            return [self._fit_along_rays(scene, template, f) for f in kept]
+            return [self._polished(scene, template, self._fit_along_rays(scene, template, f)) for f in kept]
         out = []
         for instance in kept:
             if instance.cluster < 0 or instance.coverage < c.alternative_min_coverage:
                 out.append(self._fit_along_rays(scene, template, instance))  # not one object's cluster: no better twin
             else:
-                out.append(self._best_turn(scene, template, instance, alternatives, rounds))
+                out.append(self._polished(scene, template, self._best_turn(scene, template, instance, alternatives, rounds)))
         return self.resolve(out)
+
+    def _polished(self, scene: PreparedScene, template: PreparedTemplate, found: Found) -> Found:
+        """``found`` refined once more on its cluster onto the model's faces that are not turned
+        down towards the support (``fused_top_faces``), where no one sensor is known (a fused
+        scan, or bare points whose sensor was only searched for); kept as it is where that pose
+        is not verified on the cluster or holds under ``top_faces_min_score`` of its score.
+
+        No sensor above the support sees those faces, yet the fits pair with them: a wall's
+        underside just below its top holds the top's noise that lies inside the part, and
+        whatever of the support's noise stays beyond its band pairs with the part's bottom; both
+        pull the part up (T-LESS part 07, never tuned on, in a fused scan: 2.6 mm high). Only the
+        kept pose is polished so: a turned start with those faces left out fits better than
+        before (a flipped part's bottom, now its top, is what its top's points find). The score
+        drop allowed is small: a pose pulled up counts more of the part's sides as supported, and
+        one that loses more has lost its cluster to another template's guess now and then (a
+        T-LESS part 13 in the place of an angle block polished to 14 % less)."""
+        c = self.config
+        if (
+            not c.fused_top_faces or scene.plane is None or found.cluster < 0
+            or found.coverage < c.alternative_min_coverage  # not its own cluster: its neighbours' points too
+            or (scene.viewpoint is not None and not scene.viewpoint_searched)  # one known sensor
+        ):  # fmt: skip
+            return found
+        pose = self._refine_on_segment(
+            scene, template, found.scene_from_model, self._segments(scene)[found.cluster], from_above=True
+        )
+        polished = self._verify(scene, template, pose, lenient=found.lenient)
+        held = polished is not None and polished.cluster == found.cluster
+        return polished if held and polished.score >= c.top_faces_min_score * found.score else found
 
     def _best_turn(
         self, scene: PreparedScene, template: PreparedTemplate, instance: Found, alternatives: np.ndarray,
@@ -1508,12 +1537,13 @@ class Detector:
 
     def _refine_on_segment(
         self, scene: PreparedScene, template: PreparedTemplate, pose: np.ndarray, segment: Segment,
-        *, thin_backs: bool = True,
+        *, thin_backs: bool = True, from_above: bool = False,
     ) -> np.ndarray:
         """Point-to-plane ICP (Open3D's) of the segment's refinement-resolution points onto the
         template at that resolution too (scene -> model: every segment point lies on the model,
         not the reverse); ``thin_backs=False`` pairs with the working points less thin walls'
-        back faces (:meth:`_pairable`)."""
+        back faces (:meth:`_pairable`), ``from_above`` (a scene with a support plane) with the
+        model's faces not turned down towards the support (:meth:`_polished`)."""
         import open3d as o3d
 
         c = self.config
@@ -1548,15 +1578,19 @@ class Detector:
         # tails off unevenly at a small part's edges and turns the fit (from the truth: 2-8 deg).
         floor = c.cluster_refine_noise_multiple * scene.noise_m * self._noise_factor(scene, template, pose)
         stages = [max(distance, floor) for distance in c.cluster_refine_distances_m]
+        up = scene.plane[:3] if from_above else None
         target = _once(
             scene.cache, ("o3d_template", template.name, id(template)), lambda: o3d_target(whole.points, whole.normals)
-        ) if thin_backs else None  # fmt: skip
+        ) if thin_backs and up is None else None  # fmt: skip
         with open3d_threads(c.open3d_threads):
             for i, distance in enumerate(stages):
                 source = last if i == len(stages) - 1 else early
                 if not thin_backs:  # the side facing away moves with the pose (thin walls: working points)
                     side = self._pairable(scene, template, np.linalg.inv(model_from_scene), facing=False)
                     target = o3d_target(template.points[side], template.normals[side])
+                elif up is not None:  # faces turned down towards the support: the pose turns them
+                    seen = whole.normals @ (model_from_scene[:3, :3] @ up) >= -c.sensor_side_slack
+                    target = o3d_target(whole.points[seen], whole.normals[seen]) if seen.sum() >= 20 else target
                 result = reg.registration_icp(
                     source, target, distance, model_from_scene, reg.TransformationEstimationPointToPlane(),
                     reg.ICPConvergenceCriteria(max_iteration=c.cluster_refine_iterations),

@@ -144,6 +144,22 @@ def test_scenes_of_given_meshes_hold_only_them_and_find_every_instance(tmp_path:
     assert result["correct"] == result["truth"] == result["detections"] == 4, answer
 
 
+def test_a_fused_scans_parts_are_fitted_to_what_was_seen_from_above(tmp_path: Path, shared_data: Path) -> None:
+    """A fused scan of five T-LESS parts 07 and 10 (never tuned on), as bare points: each kept
+    pose is refined once more leaving out the faces turned down to the table, which no sensor
+    saw and onto which the noise under the parts' tops paired (``fused_top_faces``). Every part
+    is found within 2 mm (before: 2.1-2.9 mm high for three of them, 2.14 mm on average)."""
+    tless = shared_data / "object_meshes" / "tless"
+    pool = read_parts([tless / "obj_07.stl", tless / "obj_10.stl"])
+    scene, parts, _, answer = unseen_scene("fused", 2, tmp_path, pool=pool)
+    found = [(d["name"], np.asarray(d["pose"])) for d in answer["detections"]]
+    syms = {name: symmetries(v, t) for name, (v, t) in parts.items()}
+    result = score(scene, found, {n: v for n, (v, _) in parts.items()}, syms)
+    assert result["correct"] == result["truth"] == result["detections"] == 5, answer
+    translations = np.array([e[0] for e in result["errors"]])
+    assert translations.max() < 0.002 and translations.mean() < 0.0015, translations
+
+
 def test_detect_finds_a_flat_part_lying_in_the_supports_noisy_band(tmp_path: Path) -> None:
     """View 4's cross is 11 mm high: the table's noise tail above its band is fitted as a second
     layer 7 mm up whose band holds the cross too; the cross fills its cells there, stays, and is
