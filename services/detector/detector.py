@@ -1590,7 +1590,8 @@ class Detector:
                     target = o3d_target(template.points[side], template.normals[side])
                 elif up is not None:  # faces turned down towards the support: the pose turns them
                     seen = whole.normals @ (model_from_scene[:3, :3] @ up) >= -c.sensor_side_slack
-                    target = o3d_target(whole.points[seen], whole.normals[seen]) if seen.sum() >= 20 else target
+                    seen |= seen.sum() < 20  # (a model of little else: all of it)
+                    target = o3d_target(whole.points[seen], whole.normals[seen])
                 result = reg.registration_icp(
                     source, target, distance, model_from_scene, reg.TransformationEstimationPointToPlane(),
                     reg.ICPConvergenceCriteria(max_iteration=c.cluster_refine_iterations),
