@@ -1712,7 +1712,7 @@ def near_symmetries(points: np.ndarray, tree: cKDTree, factor: float, count: int
     turns, spread = [], []
     for axis in _turn_axes(points):
         for angle in (0.5 * np.pi, np.pi, 1.5 * np.pi):
-            rotation = _rotation_about(axis, angle)
+            rotation = Rotation.from_rotvec(angle * axis).as_matrix()
             if any(np.trace(rotation.T @ r) > 1 + 2 * np.cos(np.radians(10)) for r in turns):
                 continue
             q = _turn_spread(points, centre, tree, rotation, 2 * factor * diameter)
@@ -1741,9 +1741,9 @@ def round_turns(points: np.ndarray, tree: cKDTree, factor: float, step_deg: floa
         return _turn_spread(points, centre, tree, rotation, 2 * factor * diameter) < factor * diameter
 
     for axis in _turn_axes(points):
-        if all(passes(_rotation_about(axis, angle)) for angle in (0.5 * np.pi, np.pi, 1.5 * np.pi)):
+        if all(passes(Rotation.from_rotvec(angle * axis).as_matrix()) for angle in (0.5 * np.pi, np.pi, 1.5 * np.pi)):
             angles = np.radians(np.arange(step_deg, 360.0 - 1e-6, step_deg))
-            turns = [_rotation_about(axis, a) for a in angles if abs(np.sin(2 * a)) > 1e-6]  # not quarter turns
+            turns = [Rotation.from_rotvec(a * axis).as_matrix() for a in angles if abs(np.sin(2 * a)) > 1e-6]  # not quarter turns
             return _turns_through(centre, [r for r in turns if passes(r)])
     return np.zeros((0, 4, 4))
 
@@ -1753,12 +1753,6 @@ def _turn_axes(points: np.ndarray) -> list[np.ndarray]:
     local = points - points.mean(axis=0)
     _, principal = np.linalg.eigh(local.T @ local)
     return [principal[:, i] for i in range(3)] + list(np.eye(3))
-
-
-def _rotation_about(axis: np.ndarray, angle: float) -> np.ndarray:
-    """The rotation by ``angle`` (radians) about the unit ``axis`` (Rodrigues)."""
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
 
 
 def _turn_spread(points: np.ndarray, centre: np.ndarray, tree: cKDTree, rotation: np.ndarray, reach: float) -> float:

@@ -20,7 +20,7 @@ from telepick.detector.bench import (
     write_parts,
 )
 from telepick.detector.config import part_diameter
-from telepick.detector.scenes import unseen_parts
+from telepick.detector.scenes import TwinScene, unseen_parts
 from telepick.errors import InputError
 from telepick.robot.assets import object_catalogue
 
@@ -56,9 +56,7 @@ def test_detect_finds_made_up_parts_in_a_view_from_files(tmp_path: Path) -> None
     for o in scene.objects:
         vertices = parts[o.name][0] @ o.world_from_object[:3, :3].T + o.world_from_object[:3, 3]
         assert abs(vertices[:, 2].min() - 0.4) < 1e-3, o.name
-    found = [(d["name"], np.asarray(d["pose"])) for d in answer["detections"]]
-    syms = {name: symmetries(v, t) for name, (v, t) in parts.items()}
-    result = score(scene, found, {n: v for n, (v, _) in parts.items()}, syms)
+    found, syms, result = _scored(scene, parts, answer)
     assert result["correct"] == result["truth"] == result["detections"] == 3, answer
     for name, pose in found:
         truth = next(o.world_from_object for o in scene.objects if o.name == name)
@@ -79,9 +77,7 @@ def test_detect_fits_made_up_parts_along_the_rays_of_the_files_pixel_grid(tmp_pa
     prepared = Detector().prepare_scene(scene.points, colours=scene.colours)
     assert not prepared.viewpoint_searched
     assert np.linalg.norm(prepared.viewpoint - scene.cameras[0][:3, 3]) < 1e-3
-    found = [(d["name"], np.asarray(d["pose"])) for d in answer["detections"]]
-    syms = {name: symmetries(v, t) for name, (v, t) in parts.items()}
-    result = score(scene, found, {n: v for n, (v, _) in parts.items()}, syms)
+    found, syms, result = _scored(scene, parts, answer)
     assert result["correct"] == result["truth"] == result["detections"] == 6, answer
     name = "unseen_7003_4_bracket"
     (truth,) = [o.world_from_object for o in scene.objects if o.name == name]
@@ -138,9 +134,7 @@ def test_scenes_of_given_meshes_hold_only_them_and_find_every_instance(tmp_path:
     assert sorted(parts) == sorted(files) == sorted(pool)
     assert all(np.array_equal(parts[n][0], pool[n][0]) for n in parts)
     assert sorted(o.name for o in scene.objects) == ["obj_07", "obj_07", "obj_10", "obj_10"]
-    found = [(d["name"], np.asarray(d["pose"])) for d in answer["detections"]]
-    syms = {name: symmetries(v, t) for name, (v, t) in parts.items()}
-    result = score(scene, found, {n: v for n, (v, _) in parts.items()}, syms)
+    _, _, result = _scored(scene, parts, answer)
     assert result["correct"] == result["truth"] == result["detections"] == 4, answer
 
 
@@ -152,9 +146,7 @@ def test_a_fused_scans_parts_are_fitted_to_what_was_seen_from_above(tmp_path: Pa
     tless = shared_data / "object_meshes" / "tless"
     pool = read_parts([tless / "obj_07.stl", tless / "obj_10.stl"])
     scene, parts, _, answer = unseen_scene("fused", 2, tmp_path, pool=pool)
-    found = [(d["name"], np.asarray(d["pose"])) for d in answer["detections"]]
-    syms = {name: symmetries(v, t) for name, (v, t) in parts.items()}
-    result = score(scene, found, {n: v for n, (v, _) in parts.items()}, syms)
+    _, _, result = _scored(scene, parts, answer)
     assert result["correct"] == result["truth"] == result["detections"] == 5, answer
     translations = np.array([e[0] for e in result["errors"]])
     assert translations.max() < 0.002 and translations.mean() < 0.0015, translations
@@ -263,3 +255,11 @@ def test_detect_finds_a_tumbled_step_in_a_ray_cast_view(tmp_path: Path, box_worl
     o3d.io.write_point_cloud(str(tmp_path / "view.ply"), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)))
     answer = detect_files(tmp_path / "view.ply", sorted(write_parts({"step": step}, tmp_path).items()))
     _found_where_put({"step": step}, answer, {"step": pose})
+
+
+def _scored(scene: TwinScene, parts: dict, answer: dict) -> tuple[list, dict, dict]:
+    """``detect_files``' answer on a scene of ``parts`` as (name, pose) pairs, the parts'
+    symmetries, and the bench's score of it."""
+    found = [(d["name"], np.asarray(d["pose"])) for d in answer["detections"]]
+    syms = {name: symmetries(v, t) for name, (v, t) in parts.items()}
+    return found, syms, score(scene, found, {n: v for n, (v, _) in parts.items()}, syms)
