@@ -54,6 +54,7 @@ SERVICES = ["robot", "capture", "fusion", "objectdb", "detector", "planner"]
 log = logging.getLogger(__name__)
 REPO = Path(__file__).resolve().parents[3]
 DETECT_S = 300  # the detector's answer to Initialization, on two loaded cores
+MESH_S = 300  # fusion's Screened Poisson mesh for Reconstruction, likewise (120 s was passed at load 5-7)
 
 
 def _free_port() -> int:
@@ -292,7 +293,7 @@ def test_operator_workflow_in_headless_chromium(twin: str, artifacts: Path, tmp_
     async def main() -> None:
         settings = UiSettings(
             http={"port": 0}, bus=BusSettings(connect=[twin]),
-            tasks={"scan_speed": 1.0, "initialize_timeout_s": DETECT_S},
+            tasks={"scan_speed": 1.0, "initialize_timeout_s": DETECT_S, "reconstruct_timeout_s": MESH_S},
         )  # fmt: skip
         ui_bus = ZenohBus.open(settings.bus)
         probe = ZenohBus.open(settings.bus)
@@ -392,7 +393,7 @@ def test_operator_workflow_in_headless_chromium(twin: str, artifacts: Path, tmp_
 
                 # Reconstruction -> the mesh replaces the cloud
                 await page.get_by_role("button", name="Reconstruction", exact=True).click()
-                await _activity(page, "Reconstruction done", 180)
+                await _activity(page, "Reconstruction done", MESH_S + 30)
                 await _until(page, "window.telepick.state.mesh !== null", 60, step="the mesh drawn")
                 await asyncio.sleep(0.5)
                 await shot(page, "reconstructed")
