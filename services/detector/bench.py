@@ -385,8 +385,8 @@ def run_bench(
                 # Shared as the service shares a request (by cost; see sharing.deal).
                 shares = [s for s in deal(names, [f"{i:03d}" for i in range(n)], costs).values() if s]
                 start = time.perf_counter()
-                with ProcessPoolExecutor(n) as pool:
-                    used = list(pool.map(_detect_share, [(scene.points, scene.colours, scene.normals, s) for s in shares]))
+                with ProcessPoolExecutor(n) as processes:
+                    used = list(processes.map(_detect_share, [(scene.points, scene.colours, scene.normals, s) for s in shares]))
                 runs[n].append(time.perf_counter() - start)
                 cpu[n].append(max(used))
         timings = {n: float(np.median(t)) for n, t in runs.items()}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -123,6 +124,38 @@ def test_the_benchs_parts_are_read_in_the_units_detect_infers_and_refused_when_u
     # The bench reads them before any scene: a bad one fails at once, with the reason.
     assert main(["bench", "detection", "--scenes", "2", "--no-baseline", "--parts", str(files[0]), str(cloud)]) == 2
     assert "no triangles" in capsys.readouterr().err
+
+
+def _share_done(args: tuple) -> float:
+    """A scale-out share that does no detecting (see the test below)."""
+    return 1.0
+
+
+def test_the_bench_draws_its_scenes_from_the_given_parts_after_its_scale_out(
+    shared_data: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--instances 2 --unseen 1 --parts ...``: the unseen scenes are drawn from the parts read
+    first, and the JSON names them beside the scale-out (the scale-out's worker processes once
+    took the parts' name, and the bench failed after it). What the test asks is that wiring: its
+    shares detect nothing and the unseen scenes are not made (both have their own tests)."""
+    from telepick.detector import bench
+
+    tless = shared_data / "object_meshes" / "tless"
+    given: dict[str, object] = {}
+
+    def unseen(scenes: int, baseline: bool, pool: object = None) -> dict:
+        given.update(scenes=scenes, pool=pool)
+        return {"methods": {}, "occlusion": {}}
+
+    monkeypatch.setattr(bench, "SCALE_OUT_REPEATS", 1)
+    monkeypatch.setattr(bench, "_detect_share", _share_done)
+    monkeypatch.setattr(bench, "_unseen", unseen)
+    files = [tless / "obj_07.stl", tless / "obj_10.stl"]
+    assert bench.run_bench(as_json=True, scenes=0, instances=2, baseline=False, unseen=1, parts=files) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert given["scenes"] == 1 and sorted(given["pool"]) == ["obj_07", "obj_10"]  # type: ignore[arg-type]
+    assert out["unseen"]["parts"] == ["obj_07", "obj_10"]
+    assert out["scale_out"]["templates"] == 10 and len(out["scale_out"]["shares"]) == 2
 
 
 def test_scenes_of_given_meshes_hold_only_them_and_find_every_instance(tmp_path: Path, shared_data: Path) -> None:
