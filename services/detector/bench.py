@@ -327,14 +327,18 @@ def run_bench(
     made-up parts (``unseen`` of each kind; read first, so that a bad file fails at once)."""
     pool = read_parts(parts, scale=parts_scale) if parts else None
     catalogue = object_catalogue()
-    meshes = {name: read_mesh(asset_path(path))[0] for name, path in catalogue.items()}
-    syms = {name: symmetries(*read_mesh(asset_path(path))) for name, path in catalogue.items()}
     rows: dict[str, dict] = {}
     table1: list[dict] = []
     all_templates = _templates(sorted(catalogue))
     # The request's resolution from every shipped part (7-15 cm: voxel_m), so one preparation serves all scenes.
     detector = Detector(DetectionConfig().for_parts(part_diameter(p) for p, _ in all_templates.values()))
-    prepared_all = {n: detector.prepare_template(n, p, normals=q, mesh=_shipped_mesh(n)) for n, (p, q) in all_templates.items()}
+    # What only the twin's scenes use: none of it with --scenes 0 (only the scale-out or the unseen scenes).
+    shipped = {name: read_mesh(asset_path(path)) for name, path in catalogue.items()} if scenes else {}
+    meshes = {name: mesh[0] for name, mesh in shipped.items()}
+    syms = {name: symmetries(*mesh) for name, mesh in shipped.items()}
+    prepared_all = {
+        n: detector.prepare_template(n, p, normals=q, mesh=_shipped_mesh(n)) for n, (p, q) in all_templates.items()
+    } if scenes else {}  # fmt: skip
     scored: dict[str, list[dict]] = {}
     for kind in ("view", "fused", "cluttered"):
         for seed in range(scenes):

@@ -97,8 +97,7 @@ def test_the_benchs_parts_are_read_in_the_units_detect_infers_and_refused_when_u
 
     from telepick.objectdb.files import load_model
 
-    tless = shared_data / "object_meshes" / "tless"
-    files = [tless / "obj_07.stl", tless / "obj_10.stl"]
+    files = _tless_pair(shared_data)
     pool = read_parts(files)
     assert sorted(pool) == ["obj_07", "obj_10"]
     for file in files:
@@ -140,7 +139,6 @@ def test_the_bench_draws_its_scenes_from_the_given_parts_after_its_scale_out(
     shares detect nothing and the unseen scenes are not made (both have their own tests)."""
     from telepick.detector import bench
 
-    tless = shared_data / "object_meshes" / "tless"
     given: dict[str, object] = {}
 
     def unseen(scenes: int, baseline: bool, pool: object = None) -> dict:
@@ -150,7 +148,7 @@ def test_the_bench_draws_its_scenes_from_the_given_parts_after_its_scale_out(
     monkeypatch.setattr(bench, "SCALE_OUT_REPEATS", 1)
     monkeypatch.setattr(bench, "_detect_share", _share_done)
     monkeypatch.setattr(bench, "_unseen", unseen)
-    files = [tless / "obj_07.stl", tless / "obj_10.stl"]
+    files = _tless_pair(shared_data)
     assert bench.run_bench(as_json=True, scenes=0, instances=2, baseline=False, unseen=1, parts=files) == 0
     out = json.loads(capsys.readouterr().out)
     assert given["scenes"] == 1 and sorted(given["pool"]) == ["obj_07", "obj_10"]  # type: ignore[arg-type]
@@ -161,8 +159,7 @@ def test_the_bench_draws_its_scenes_from_the_given_parts_after_its_scale_out(
 def test_scenes_of_given_meshes_hold_only_them_and_find_every_instance(tmp_path: Path, shared_data: Path) -> None:
     """``--parts`` with two T-LESS parts nothing was tuned on: a single view of two of each is
     drawn from them alone, and ``telepick detect``'s path finds all four where they lie."""
-    tless = shared_data / "object_meshes" / "tless"
-    pool = read_parts([tless / "obj_07.stl", tless / "obj_10.stl"])
+    pool = read_parts(_tless_pair(shared_data))
     scene, parts, files, answer = unseen_scene("view", 1, tmp_path, pool=pool)
     assert sorted(parts) == sorted(files) == sorted(pool)
     assert all(np.array_equal(parts[n][0], pool[n][0]) for n in parts)
@@ -176,8 +173,7 @@ def test_a_fused_scans_parts_are_fitted_to_what_was_seen_from_above(tmp_path: Pa
     pose is refined once more leaving out the faces turned down to the table, which no sensor
     saw and onto which the noise under the parts' tops paired (``fused_top_faces``). Every part
     is found within 2 mm (before: 2.1-2.9 mm high for three of them, 2.14 mm on average)."""
-    tless = shared_data / "object_meshes" / "tless"
-    pool = read_parts([tless / "obj_07.stl", tless / "obj_10.stl"])
+    pool = read_parts(_tless_pair(shared_data))
     scene, parts, _, answer = unseen_scene("fused", 2, tmp_path, pool=pool)
     _, _, result = _scored(scene, parts, answer)
     assert result["correct"] == result["truth"] == result["detections"] == 5, answer
@@ -288,6 +284,12 @@ def test_detect_finds_a_tumbled_step_in_a_ray_cast_view(tmp_path: Path, box_worl
     o3d.io.write_point_cloud(str(tmp_path / "view.ply"), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)))
     answer = detect_files(tmp_path / "view.ply", sorted(write_parts({"step": step}, tmp_path).items()))
     _found_where_put({"step": step}, answer, {"step": pose})
+
+
+def _tless_pair(shared_data: Path) -> list[Path]:
+    """T-LESS parts 07 and 10 of the data (millimetres), which nothing was tuned on."""
+    tless = shared_data / "object_meshes" / "tless"
+    return [tless / "obj_07.stl", tless / "obj_10.stl"]
 
 
 def _scored(scene: TwinScene, parts: dict, answer: dict) -> tuple[list, dict, dict]:
