@@ -72,6 +72,18 @@ class DetectionConfig(_Section):
     workspace_max_m: list[float] | None = Field(default=None, min_length=3, max_length=3)
     remove_plane: bool = Field(default=True, description="Drop the scene's largest plane (the table) first")
     plane_distance_m: float = Field(default=0.005, gt=0, description="Plane inlier distance")
+    support_band_sigmas: float = Field(
+        default=5.0, ge=0,
+        description="Points within this many sigmas of the support's noise above it go with it (plane_distance_m at "
+        "most; sigma: robust, of its points below it, where no part is): the twin's stereo noise, 1.0-4.2 mm on the "
+        "working voxels, fills the whole band; under 0.5 mm of noise a part 3 mm thick lying flat stays (0: "
+        "plane_distance_m always)",
+    )
+    min_support_band_m: float = Field(
+        default=0.001, ge=0,
+        description="The support's band is never thinner (a plate sampled on both faces averages to its middle in "
+        "the working voxels: 3 mm thick, 1.5 mm up)",
+    )
     min_plane_fraction: float = Field(default=0.2, ge=0, le=1, description="Smaller planes are kept")
     support_min_over: float = Field(
         default=0.8, ge=0, le=1,

@@ -435,8 +435,9 @@ class Detector:
                     inliers = np.abs(signed) < c.plane_distance_m
                     first = plane
                     first_area = _area_cells(cloud.points[inliers], first, c.plane_cell_m)
-                    keep = signed > c.plane_distance_m
-                    keep_raw = raw.points @ plane[:3] + plane[3] > c.plane_distance_m
+                    keep = signed > _support_band(signed, c)
+                    signed_raw = raw.points @ plane[:3] + plane[3]
+                    keep_raw = signed_raw > _support_band(signed_raw, c)
                 else:
                     # The support's noisy top fills the cells of its layer sparsely; a flat part
                     # lying in that band fills its own, and stays.
@@ -1843,6 +1844,17 @@ def _within_outline(support: np.ndarray, plane: np.ndarray, *point_sets: np.ndar
         return [np.full(len(points), -np.inf) for points in point_sets]
     edges = outline.equations  # unit outward normals: a point's signed distance to each edge
     return [-((points @ axes) @ edges[:, :2].T + edges[:, 2]).max(axis=1, initial=-np.inf) for points in point_sets]
+
+
+def _support_band(signed: np.ndarray, config: DetectionConfig) -> float:
+    """How far above the support its own points reach (``signed``: their heights over it): so
+    many robust sigmas (``support_band_sigmas``) of those within its band below it, where no
+    part reaches, between ``min_support_band_m`` and ``plane_distance_m``."""
+    below = -signed[(signed < 0) & (signed > -config.plane_distance_m)]
+    if config.support_band_sigmas <= 0 or len(below) < 100:
+        return config.plane_distance_m
+    sigma = 1.4826 * float(np.median(below))  # a half-normal's median is 0.674 sigma
+    return float(np.clip(config.support_band_sigmas * sigma, config.min_support_band_m, config.plane_distance_m))
 
 
 def _support_face(

@@ -213,6 +213,21 @@ def test_detect_finds_small_made_up_parts_at_the_requests_finer_voxel(tmp_path: 
     _found_where_put(parts, *_sampled_scene(parts, places, tmp_path, seed=33))
 
 
+def test_detect_finds_a_thin_plate_lying_flat_in_a_sampled_scene(tmp_path: Path, shared_data: Path) -> None:
+    """The data's plate with holes, 10 cm across and 3.5 mm thick, lying flat on the sampled
+    table slab beside a made-up part (0.3 mm of noise): the support's band follows its noise
+    (1.7 mm here), and the plate, which the fixed 5 mm band took with the table, is found
+    where it lies."""
+    from telepick.robot.assets import read_mesh
+
+    vertices, triangles = read_mesh(shared_data / "object_meshes" / "trimesh_models" / "plate_holes.STL")
+    vertices = vertices - (vertices.min(axis=0) + vertices.max(axis=0)) / 2
+    parts = {"a_plate": (vertices * (0.1 / part_diameter(vertices)), np.array(triangles))}
+    parts.update(list(unseen_parts(35).items())[:1])
+    assert np.ptp(parts["a_plate"][0][:, 2]) < 0.004
+    _found_where_put(parts, *_sampled_scene(parts, ((-0.08, 0.02), (0.1, -0.06)), tmp_path, seed=4))
+
+
 def _sampled_scene(
     parts: dict[str, tuple[np.ndarray, np.ndarray]], places: tuple, folder: Path, *, seed: int
 ) -> tuple[dict, dict[str, np.ndarray]]:
