@@ -152,6 +152,20 @@ class DetectionConfig(_Section):
         "one is a piece of a drifted copy of the support)",
     )
     plane_cell_m: float = Field(default=0.02, gt=0, description="Cell size of a plane's covered area")
+    thin_parts: bool = Field(
+        default=True,
+        description="Parts thinner than the support's band (a 3.5 mm plate under 1-1.5 mm of noise, whose band is "
+        "5 mm) stay where they lie flat on it: patches of cells whose points lie clearly above it (thin_*)",
+    )
+    thin_cell_m: float = Field(default=0.01, gt=0, description="Cells of those patches")
+    thin_raised_m: float = Field(default=0.002, ge=0, description="A cell's points' median height over the support, at least")
+    thin_evidence: float = Field(
+        default=4.0, ge=0, description="... and this many standard errors of that median (the twin's noise: none, at 2-3 mm)"
+    )
+    thin_min_points: int = Field(default=3, ge=1, description="Working points a cell holds, at least")
+    thin_min_cells: int = Field(
+        default=6, ge=1, description="Cells a patch holds, at least (at most: later_plane_part of the support's area)"
+    )
     # Keypoints.
     harris_radius_m: float = Field(default=0.012, gt=0, description="Neighbourhood of the normals' covariance")
     harris_nms_radius_m: float = Field(default=0.01, gt=0, description="Non-maximum suppression radius")

@@ -435,9 +435,15 @@ class Detector:
                     inliers = np.abs(signed) < c.plane_distance_m
                     first = plane
                     first_area = _area_cells(cloud.points[inliers], first, c.plane_cell_m)
-                    keep = signed > _support_band(signed, c)
+                    band = _support_band(signed, c)
                     signed_raw = raw.points @ plane[:3] + plane[3]
+                    keep = signed > band
                     keep_raw = signed_raw > _support_band(signed_raw, c)
+                    if c.thin_parts:  # parts thinner than the band, lying flat on the support
+                        largest = c.later_plane_part * first_area * (c.plane_cell_m / c.thin_cell_m) ** 2
+                        thin = _thin_parts(cloud.points, signed, plane, band, largest, c)
+                        keep |= thin(cloud.points)
+                        keep_raw |= thin(raw.points)
                 else:
                     # The support's noisy top fills the cells of its layer sparsely; a flat part
                     # lying in that band fills its own, and stays.
@@ -1931,6 +1937,46 @@ def _area_cells(points: np.ndarray, plane: np.ndarray, cell_m: float) -> int:
     return len(unique_ints(voxel_keys(on_plane, cell_m)))
 
 
+class _PlaneGrid:
+    """Cells of ``cell_m`` on a plane (in its :func:`plane_axes`), over the outline of the
+    points it is made of."""
+
+    def __init__(self, points: np.ndarray, plane: np.ndarray, cell_m: float) -> None:
+        self.axes, self.cell_m = np.stack(plane_axes(plane[:3]), axis=1), cell_m
+        grid = np.floor(points @ self.axes / cell_m)
+        self.origin = grid.min(axis=0)
+        self.shape = tuple((grid.max(axis=0) - self.origin + 1).astype(np.int64))
+
+    def cells(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The points' cells ``(rows, columns)``, and which points fall on the grid."""
+        ij = (np.floor(points @ self.axes / self.cell_m) - self.origin).astype(np.int64)
+        inside = np.all((ij >= 0) & (ij < self.shape), axis=1)
+        return ij[inside].T, inside
+
+    def index(self, points: np.ndarray) -> np.ndarray:
+        """The flat index of each point's cell (``-1`` off the grid)."""
+        ij, inside = self.cells(points)
+        flat = np.full(len(points), -1, dtype=np.int64)
+        flat[inside] = np.ravel_multi_index(tuple(ij), self.shape)
+        return flat
+
+    def tally(self, points: np.ndarray) -> np.ndarray:
+        """How many of the points fall in each cell."""
+        flat = self.index(points)
+        return np.bincount(flat[flat >= 0], minlength=int(np.prod(self.shape))).reshape(self.shape)
+
+    def test(self, cells: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+        """Whether points fall in the marked ``cells`` (a boolean grid)."""
+
+        def test(points: np.ndarray) -> np.ndarray:
+            ij, inside = self.cells(points)
+            out = np.zeros(len(points), dtype=bool)
+            out[inside] = cells[tuple(ij)]
+            return out
+
+        return test
+
+
 def _flat_parts(
     layer: np.ndarray, above: np.ndarray, plane: np.ndarray, cell_m: float, filled: float, contrast: float,
     largest: float,
@@ -1945,39 +1991,64 @@ def _flat_parts(
     a copy."""
     from scipy import ndimage
 
-    axes = np.stack(plane_axes(plane[:3]), axis=1)
-    grid = np.floor(layer @ axes / cell_m)
-    origin = grid.min(axis=0)
-    shape = (grid.max(axis=0) - origin + 1).astype(np.int64)
-
-    def cells(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The points' cells on the layer's grid ``(rows, columns)``, and which fall on it."""
-        ij = (np.floor(points @ axes / cell_m) - origin).astype(np.int64)
-        inside = np.all((ij >= 0) & (ij < shape), axis=1)
-        return ij[inside].T, inside
-
-    def tally(points: np.ndarray) -> np.ndarray:
-        counts = np.zeros(shape, dtype=np.int64)
-        np.add.at(counts, tuple(cells(points)[0]), 1)
-        return counts
-
-    counts = tally(layer)
+    grid = _PlaneGrid(layer, plane, cell_m)
+    counts = grid.tally(layer)
     typical = float(np.median(counts[counts > 0]))
     if typical >= filled:
         return lambda points: np.zeros(len(points), dtype=bool)
     patches, count = ndimage.label(counts >= max(filled, contrast * typical), structure=np.ones((3, 3)))
     label = patches.ravel()
-    flat = np.bincount(label, counts.ravel(), count + 1) > np.bincount(label, tally(above).ravel(), count + 1)
+    flat = np.bincount(label, counts.ravel(), count + 1) > np.bincount(label, grid.tally(above).ravel(), count + 1)
     flat &= np.bincount(label, minlength=count + 1) <= largest
     flat[0] = False  # the cells outside every patch
+    return grid.test(flat[patches])
 
-    def test(points: np.ndarray) -> np.ndarray:
-        ij, inside = cells(points)
-        out = np.zeros(len(points), dtype=bool)
-        out[inside] = flat[patches[tuple(ij)]]
-        return out
 
-    return test
+def _thin_parts(
+    points: np.ndarray, lift: np.ndarray, plane: np.ndarray, band: float, largest: float, config: DetectionConfig
+) -> Callable[[np.ndarray], np.ndarray]:
+    """Where parts thinner than the support's band lie on it, as a test of points (``lift``:
+    their heights over it): on the support's grid of ``thin_cell_m``, in a connected patch of
+    ``thin_min_cells`` to ``largest`` cells whose points lie ``thin_raised_m`` or more above the
+    support (their median), and ``thin_evidence`` standard errors of it (the support's noise
+    averages out over a cell), with nothing standing beyond 3 x ``plane_distance_m`` over them,
+    and more of their points in the band than above it (a taller part's foot has its body over
+    it); taken one cell wider, as far down as ``min_support_band_m``."""
+    from scipy import ndimage
+
+    c = config
+    far = 3 * c.plane_distance_m
+    near = np.abs(lift) <= far
+    if np.count_nonzero(near) < 3:
+        return lambda p: np.zeros(len(p), dtype=bool)
+    grid = _PlaneGrid(points[near], plane, c.thin_cell_m)
+    cell, heights = grid.index(points[near]), lift[near]
+    size = int(np.prod(grid.shape))
+
+    def tally(which: np.ndarray) -> np.ndarray:
+        return np.bincount(cell[which], minlength=size)
+
+    counts, tall = tally(slice(None)), grid.tally(points[lift > far]).ravel()
+    # Medians (costly) only where one can reach thin_raised_m: half the points or more that high.
+    maybe = (counts >= c.thin_min_points) & (2 * tally(heights >= c.thin_raised_m) >= counts) & (tall == 0)
+    pick = maybe[cell]
+    cells = np.unique(cell[pick])
+    median, spread = np.zeros(size), np.zeros(size)
+    if len(cells):
+        median[cells] = ndimage.median(heights[pick], cell[pick], cells)
+        spread[cells] = 1.4826 * ndimage.median(np.abs(heights[pick] - median[cell[pick]]), cell[pick], cells)
+    error = 1.2533 * spread / np.sqrt(np.maximum(counts, 1))  # a median's standard error
+    raised = maybe & (median >= c.thin_raised_m) & (median >= c.thin_evidence * error)
+    patches, count = ndimage.label(raised.reshape(grid.shape), structure=np.ones((3, 3)))
+    label = patches.ravel()
+    in_band = tally((heights > c.thin_raised_m) & (heights <= band))
+    over = tally(heights > band) + tall
+    area = np.bincount(label, minlength=count + 1)
+    thin = (area >= c.thin_min_cells) & (area <= largest)
+    thin &= np.bincount(label, in_band, count + 1) >= np.bincount(label, over, count + 1)
+    thin[0] = False  # the cells outside every patch
+    inside = grid.test(ndimage.binary_dilation(thin[patches], structure=np.ones((3, 3))))
+    return lambda p: inside(p) & (p @ plane[:3] + plane[3] > c.min_support_band_m)
 
 
 def view_evidence(

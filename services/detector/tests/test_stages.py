@@ -233,7 +233,7 @@ def test_a_flat_part_in_the_tables_noisy_band_stays(box_surface) -> None:
 def test_the_supports_band_is_as_thick_as_its_noise(box_surface) -> None:
     """Under 0.3 mm of noise a 3 mm plate lying flat beside a box stays, and the table goes (5
     robust sigmas of its points below it: about 1.1 mm); the 5 mm band of a noisy sensor took
-    the plate with it. Heights of 2 mm noise fill the band, and parts above it change nothing."""
+    the plate with it (the band alone: without thin_parts). Heights of 2 mm noise fill the band, and parts above it change nothing."""
     from telepick.detector.config import DetectionConfig
     from telepick.detector.detector import Detector, _support_band
 
@@ -248,7 +248,7 @@ def test_the_supports_band_is_as_thick_as_its_noise(box_surface) -> None:
     scene = np.vstack([table[~hidden], plate, tall])
     top = plate[plate[:, 2] > 0.0025]
     for sigmas, stays in ((5.0, True), (0.0, False)):
-        config = DetectionConfig(visibility=False, cluster_hypotheses=False, support_band_sigmas=sigmas)
+        config = DetectionConfig(visibility=False, cluster_hypotheses=False, support_band_sigmas=sigmas, thin_parts=False)
         kept = Detector(config).prepare_scene(scene).points
         assert (np.mean(cKDTree(kept).query(top)[0] < 0.003) > 0.9) == stays, sigmas
         assert np.count_nonzero(cKDTree(np.vstack([plate, tall])).query(kept)[0] > 0.005) < 20  # the table went
@@ -258,6 +258,32 @@ def test_the_supports_band_is_as_thick_as_its_noise(box_surface) -> None:
     assert _support_band(rng.normal(0, 0.0001, 20000), config) == config.min_support_band_m
     assert _support_band(rng.normal(0, 0.002, 20000), config) == config.plane_distance_m
     assert _support_band(np.full(50, -0.001), config) == config.plane_distance_m  # too few to measure
+
+
+def test_a_plate_thinner_than_the_supports_band_stays_where_it_lies_flat(box_surface) -> None:
+    """Under 1 mm of noise the support's band is about 4 mm: a 3.5 mm plate lying flat lies in
+    it, yet its cells' points lie clearly above the table, and it stays (``thin_parts``); the
+    table goes, and so do a tall box's foot and its footprint's rim in the band."""
+    from telepick.detector.config import DetectionConfig
+    from telepick.detector.detector import Detector
+
+    rng = np.random.default_rng(7)
+    table = _table(rng)
+    plate_faces, plate_normals = box_surface(np.array([0.08, 0.05, 0.0035]), 0.002)
+    plate = plate_faces[plate_normals[:, 2] > -0.5] + [0.05, 0.02, 0.00175]  # as seen from above
+    plate += rng.normal(0, 0.001, plate.shape)
+    hidden = (np.abs(table[:, 0] - 0.05) < 0.04) & (np.abs(table[:, 1] - 0.02) < 0.025)
+    tall_faces, _ = box_surface(np.array([0.05, 0.05, 0.04]), 0.003)
+    tall = tall_faces + [-0.1, 0.0, 0.02]
+    scene = np.vstack([table[~hidden], plate, tall])
+    top = plate[plate[:, 2] > 0.003]
+    foot = tall[(tall[:, 2] > 0.001) & (tall[:, 2] < 0.003)]
+    for thin in (True, False):
+        kept = Detector(DetectionConfig(visibility=False, cluster_hypotheses=False, thin_parts=thin)).prepare_scene(scene).points
+        near = cKDTree(kept)
+        assert (np.mean(near.query(top)[0] < 0.003) > 0.9) == thin, thin
+        assert np.count_nonzero(cKDTree(np.vstack([plate, tall])).query(kept)[0] > 0.005) < 20  # the table went
+        assert np.mean(near.query(foot)[0] < 0.002) < 0.2  # the box's foot went with it
 
 
 def test_with_no_table_a_parts_large_face_is_no_support(box_surface) -> None:

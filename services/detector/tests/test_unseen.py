@@ -218,14 +218,47 @@ def test_detect_finds_a_thin_plate_lying_flat_in_a_sampled_scene(tmp_path: Path,
     table slab beside a made-up part (0.3 mm of noise): the support's band follows its noise
     (1.7 mm here), and the plate, which the fixed 5 mm band took with the table, is found
     where it lies."""
+    parts = _plate_and_part(shared_data)
+    _found_where_put(parts, *_sampled_scene(parts, ((-0.08, 0.02), (0.1, -0.06)), tmp_path, seed=4))
+
+
+def test_detect_finds_a_thin_plate_lying_flat_in_its_supports_band(
+    tmp_path: Path, shared_data: Path, box_world, ray_cast  # noqa: ANN001
+) -> None:
+    """The plate and the part in a ray-cast view whose depth noise grows with range (1.2 mm at
+    0.7 m): the support's band is 5 mm and holds the plate, whose cells' points yet lie clearly
+    above the table (``thin_parts``); each is found where it lies."""
+    import open3d as o3d
+
+    from telepick.detector.offline import detect_files
+
+    parts = _plate_and_part(shared_data)
+    rng = np.random.default_rng(8)
+    meshes, truth = [], {}
+    for (name, (vertices, triangles)), (x, y) in zip(sorted(parts.items()), ((-0.06, 0.03), (0.08, -0.05)), strict=True):
+        pose = np.eye(4)
+        pose[:3, :3] = Rotation.from_euler("z", rng.uniform(0, 360), degrees=True).as_matrix()
+        pose[:3, 3] = [x, y, -vertices[:, 2].min()]
+        truth[name] = pose
+        placed = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles))
+        meshes.append(placed.transform(pose))
+    world = box_world([((0.6, 0.6, 0.02), (0.0, 0.0, -0.01))], *meshes)
+    points, _ = ray_cast(world, np.array([0.3, -0.35, 0.55]), noise=lambda t: rng.normal(0, 0.0005 + 0.0015 * t**2))
+    scene_file = tmp_path / "view.ply"
+    kept = (np.abs(points[:, :2]) < 0.28).all(axis=1)
+    o3d.io.write_point_cloud(str(scene_file), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[kept])))
+    _found_where_put(parts, detect_files(scene_file, sorted(write_parts(parts, tmp_path).items())), truth)
+
+
+def _plate_and_part(shared_data: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The data's plate with holes at 10 cm across (3.5 mm thick, lying flat), and a made-up part."""
     from telepick.robot.assets import read_mesh
 
     vertices, triangles = read_mesh(shared_data / "object_meshes" / "trimesh_models" / "plate_holes.STL")
     vertices = vertices - (vertices.min(axis=0) + vertices.max(axis=0)) / 2
     parts = {"a_plate": (vertices * (0.1 / part_diameter(vertices)), np.array(triangles))}
-    parts.update(list(unseen_parts(35).items())[:1])
     assert np.ptp(parts["a_plate"][0][:, 2]) < 0.004
-    _found_where_put(parts, *_sampled_scene(parts, ((-0.08, 0.02), (0.1, -0.06)), tmp_path, seed=4))
+    return parts | dict(list(unseen_parts(35).items())[:1])
 
 
 def _sampled_scene(
