@@ -280,6 +280,17 @@ class DetectionConfig(_Section):
         description="Where no mesh is fitted along rays, a turn about the round axis replaces the one kept when the "
         "cluster's points at the refinement voxel lie closer to it by this many standard errors (paired)",
     )
+    round_sweep_step_deg: float = Field(
+        default=2.0, ge=0,
+        description="... and the turns about it, every this many degrees, on which the cluster's points lie closest "
+        "(unrefined: a turn about the round axis keeps the round surface where it is) are tried too "
+        "(round_sweep_keep): a disc whose small features nearly repeat every 60 degrees (the data's cycloidal, "
+        "sampled at 0.5 mm of noise, 12 seeds) was kept 58 or 123 degrees off twice and 8-18 degrees off 8 times, "
+        "no 30-degree turn refined onto its truth; with the sweep all 12 within 0.6 degrees (0: none)",
+    )
+    round_sweep_points: int = Field(default=600, ge=10, description="Cluster points the sweep scores each turn on")
+    round_sweep_keep: int = Field(default=5, ge=0, description="Best turns of the sweep refined and weighed")
+    round_sweep_apart_deg: float = Field(default=10.0, ge=0, description="... this far apart, and from the kept turn")
     alternative_min_coverage: float = Field(
         default=0.8, ge=0, le=1, description="Only instances explaining this share of their cluster try them"
     )

@@ -711,7 +711,7 @@ class Detector:
             # off, and the least of those, 0.1 % below the kept turn's, was 23 degrees off.
             members = self._raw_members(scene, cluster)
             kept = self._surface_residuals(scene, template, best, members)
-            for other in turned(best, rounds):
+            for other in turned(best, [*rounds, *self._round_sweep(scene, template, best, members, rounds)]):
                 residuals = self._surface_residuals(scene, template, other, members)
                 gain = kept - residuals
                 if (other.lenient <= best.lenient and len(gain) > 1
@@ -741,7 +741,8 @@ class Detector:
 
         best = max(weighed(turned(instance, [np.eye(4), *alternatives]) or [instance]), key=ranked)
         if len(rounds):
-            best = max([best, *weighed(turned(best[0], rounds))], key=ranked)
+            sweep = self._round_sweep(scene, template, best[0], self._raw_members(scene, cluster), rounds)
+            best = max([best, *weighed(turned(best[0], [*rounds, *sweep]))], key=ranked)
         chosen, pose, _ = best
         if c.ray_fit_final_kernel > 0:  # the kept turn's last stage (the choice's fits stop short of it)
             kept = dataclasses.replace(chosen, scene_from_model=pose)
@@ -1485,14 +1486,45 @@ class Detector:
         met, _ = mesh.cast(pose[:3, :3].T @ (scene.viewpoint - pose[:3, 3]), directions @ pose[:3, :3])
         return int(np.count_nonzero(met < ranges[near] - self.config.ray_choice_kernel * sigma_m))
 
+    def _round_sweep(
+        self, scene: PreparedScene, template: PreparedTemplate, found: Found, members: np.ndarray, rounds: np.ndarray
+    ) -> list[np.ndarray]:
+        """The turns about the template's round axis (that of ``rounds``), every
+        ``round_sweep_step_deg``, on which a sample of the cluster's points (``members``) lies
+        closest (:meth:`_surface_residuals`, unrefined): up to ``round_sweep_keep`` of them,
+        best first, ``round_sweep_apart_deg`` or more apart and from ``found``, each closer
+        than ``found`` itself (under a few tenths of a mm of noise the right turn is among the
+        first five, not always the first: the pose they turn is not refined yet)."""
+        c = self.config
+        if c.round_sweep_step_deg <= 0 or not len(rounds) or not len(members):
+            return []
+        turns = _sweep_turns(rounds[0], c.round_sweep_step_deg)
+        pick = members[:: max(1, len(members) // c.round_sweep_points)]
+        local = transform_points(np.linalg.inv(found.scene_from_model), scene.raw.points[pick])
+        # In the model's frame each turn moves the points by its inverse: (S, N, 3) at once.
+        moved = np.einsum("sji,snj->sni", turns[:, :3, :3], local[None] - turns[:, None, :3, 3])
+        cost = self._model_residuals(template, moved.reshape(-1, 3)).reshape(len(turns), -1).mean(axis=1)
+        angles = np.arange(len(turns)) * c.round_sweep_step_deg
+        picked: list[float] = []
+        for i in np.argsort(cost, kind="stable"):
+            if cost[i] >= cost[0] or len(picked) == c.round_sweep_keep:
+                break
+            apart = [abs((angles[i] - a + 180) % 360 - 180) for a in [0.0, *picked]]
+            if min(apart) >= c.round_sweep_apart_deg:  # not the kept turn, nor one already picked
+                picked.append(float(angles[i]))
+        return [turns[int(round(a / c.round_sweep_step_deg))] for a in picked]
+
     def _surface_residuals(
         self, scene: PreparedScene, template: PreparedTemplate, found: Found, members: np.ndarray
     ) -> np.ndarray:
         """How far each refinement-resolution scene point of ``members`` (a cluster's) lies off
         the posed template there: its squared point-to-plane distance to its nearest fine
         point, at most ``inlier_m`` squared."""
-        pose = found.scene_from_model
-        local = transform_points(np.linalg.inv(pose), scene.raw.points[members])
+        return self._model_residuals(template, transform_points(np.linalg.inv(found.scene_from_model), scene.raw.points[members]))
+
+    def _model_residuals(self, template: PreparedTemplate, local: np.ndarray) -> np.ndarray:
+        """Model-frame points' squared point-to-plane distances to the template's nearest fine
+        points, at most ``inlier_m`` squared."""
         _, nearest = self._fine_tree(template).query(local, workers=1)
         fine = self._fine(template)
         off = np.einsum("ij,ij->i", local - fine.points[nearest], fine.normals[nearest])
@@ -1767,6 +1799,16 @@ def _turn_spread(points: np.ndarray, centre: np.ndarray, tree: cKDTree, rotation
     its points' distances to it (searched up to ``reach``)."""
     d, _ = tree.query((points - centre) @ rotation.T + centre, distance_upper_bound=reach, workers=1)
     return float(np.quantile(np.minimum(d, 1.0), 0.9))
+
+
+def _sweep_turns(turn: np.ndarray, step_deg: float) -> np.ndarray:
+    """Turns ``(S, 4, 4)`` every ``step_deg`` about the axis of ``turn`` (a turn about a line),
+    the first of them none."""
+    axis = Rotation.from_matrix(turn[:3, :3]).as_rotvec()
+    axis /= np.linalg.norm(axis)
+    centre = np.linalg.lstsq(np.eye(3) - turn[:3, :3], turn[:3, 3], rcond=None)[0]  # a point on the line
+    angles = np.radians(np.arange(0.0, 360.0 - 1e-6, step_deg))
+    return _turns_through(centre, list(Rotation.from_rotvec(np.outer(angles, axis)).as_matrix()))
 
 
 def _turns_through(centre: np.ndarray, rotations: list[np.ndarray]) -> np.ndarray:

@@ -125,3 +125,37 @@ def test_detect_sets_a_part_round_but_for_its_slots_at_its_own_turn(
     nearest = _closest_symmetric(pose, truth, vertices * 0.001, symmetries(vertices * 0.001, triangles))
     translation_m, rotation_deg = _errors(pose, nearest)
     assert rotation_deg < 3.0 and translation_m < 0.002, (rotation_deg, translation_m)
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_a_disc_whose_features_nearly_repeat_is_set_at_its_own_turn(shared_data: Path, seed: int) -> None:
+    """The data's cycloidal disc (6.5 cm; turned by any angle about its axis it lies within
+    1 mm of itself on average, nearest every 60 degrees) lying flat on a sampled table at
+    0.5 mm of noise: found at its own turn about the axis (``round_sweep_step_deg``: the
+    closest of every 2 degrees, unrefined, then refined and weighed; with only the 30-degree
+    turns both seeds fail)."""
+    from scipy.spatial.transform import Rotation
+
+    from telepick.detector.bench import mssd, symmetries
+    from telepick.detector.config import DetectionConfig, part_diameter
+    from telepick.detector.detector import Detector
+    from telepick.objectdb.files import sample_surface
+
+    vertices, triangles = read_mesh(shared_data / "object_meshes" / "trimesh_models" / "cycloidal.ply")
+    vertices = vertices - (vertices.min(axis=0) + vertices.max(axis=0)) / 2
+    vertices = vertices * (0.1 / part_diameter(vertices))
+    detector = Detector(DetectionConfig().for_parts([part_diameter(vertices)]))
+    model, normals, _ = sample_surface(vertices, triangles, count=20000, seed=1)
+    template = detector.prepare_template("disc", model, normals=normals, mesh=(vertices, triangles))
+    rng = np.random.default_rng(seed)
+    truth = np.eye(4)
+    truth[:3, :3] = Rotation.from_euler("z", rng.uniform(0, 360), degrees=True).as_matrix()
+    truth[:3, 3] = [0.0, 0.0, -vertices[:, 2].min()]
+    disc = sample_surface(vertices @ truth[:3, :3].T + truth[:3, 3], triangles, count=12000, seed=seed + 5)[0]
+    grid = np.arange(-0.15, 0.15, 0.002)
+    table = np.c_[np.stack(np.meshgrid(grid, grid), axis=-1).reshape(-1, 2), np.zeros(grid.size**2)]
+    points = np.vstack([disc, table])
+    found = detector.detect(detector.prepare_scene(points + rng.normal(0, 0.0005, points.shape)), [template])
+    assert len(found) == 1
+    turns = symmetries(vertices, triangles)
+    assert mssd(vertices, found[0].scene_from_model, truth, turns) < 0.02 * part_diameter(vertices)
