@@ -723,7 +723,8 @@ class Detector:
         # points seen past it tell it from the part (seeds 0-15 of the bench's twin scenes, every
         # turn fitted: 9 more parts found than by the choice above, support x share explained x
         # tightness; 4 more with the points seen past).
-        points = scene.raw.points[self._raw_members(scene, cluster)]
+        members = self._raw_members(scene, cluster)
+        points = scene.raw.points[members]
         sigma = scene.noise_m * self._noise_factor(scene, template, instance.scene_from_model)
 
         def weighed(turns: list[Found]) -> list[tuple[Found, np.ndarray, float]]:
@@ -741,7 +742,7 @@ class Detector:
 
         best = max(weighed(turned(instance, [np.eye(4), *alternatives]) or [instance]), key=ranked)
         if len(rounds):
-            sweep = self._round_sweep(scene, template, best[0], self._raw_members(scene, cluster), rounds)
+            sweep = self._round_sweep(scene, template, best[0], members, rounds)
             best = max([best, *weighed(turned(best[0], [*rounds, *sweep]))], key=ranked)
         chosen, pose, _ = best
         if c.ray_fit_final_kernel > 0:  # the kept turn's last stage (the choice's fits stop short of it)
