@@ -1506,14 +1506,13 @@ class Detector:
         moved = np.einsum("sji,snj->sni", turns[:, :3, :3], local[None] - turns[:, None, :3, 3])
         cost = self._model_residuals(template, moved.reshape(-1, 3)).reshape(len(turns), -1).mean(axis=1)
         angles = np.arange(len(turns)) * c.round_sweep_step_deg
-        picked: list[float] = []
+        picked = [0]  # the kept turn (none) first: the others keep away from it
         for i in np.argsort(cost, kind="stable"):
-            if cost[i] >= cost[0] or len(picked) == c.round_sweep_keep:
+            if cost[i] >= cost[0] or len(picked) > c.round_sweep_keep:
                 break
-            apart = [abs((angles[i] - a + 180) % 360 - 180) for a in [0.0, *picked]]
-            if min(apart) >= c.round_sweep_apart_deg:  # not the kept turn, nor one already picked
-                picked.append(float(angles[i]))
-        return [turns[int(round(a / c.round_sweep_step_deg))] for a in picked]
+            if np.abs((angles[i] - angles[picked] + 180) % 360 - 180).min() >= c.round_sweep_apart_deg:
+                picked.append(int(i))
+        return list(turns[picked[1:]])
 
     def _surface_residuals(
         self, scene: PreparedScene, template: PreparedTemplate, found: Found, members: np.ndarray

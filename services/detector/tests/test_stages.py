@@ -230,6 +230,24 @@ def test_a_flat_part_in_the_tables_noisy_band_stays(box_surface) -> None:
     assert np.mean(near.query(foot)[0] < 0.002) < 0.2  # the tall part's foot went with it
 
 
+def _plate_beside_a_box(
+    box_surface, rng: np.random.Generator, *, thickness: float, table_noise: float, plate_noise: float = 0.0  # noqa: ANN001
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A table (``table_noise`` of depth noise) with an 8 x 5 cm plate lying flat on it and a
+    4 cm box beside it, as seen from above (the table under the plate and the plate's underside
+    hidden): ``(scene, plate, box)``."""
+    table = _table(rng)
+    table[:, 2] *= table_noise / 0.001
+    plate_faces, plate_normals = box_surface(np.array([0.08, 0.05, thickness]), 0.002)
+    plate = plate_faces[plate_normals[:, 2] > -0.5] + [0.05, 0.02, thickness / 2]
+    if plate_noise > 0:
+        plate += rng.normal(0, plate_noise, plate.shape)
+    hidden = (np.abs(table[:, 0] - 0.05) < 0.04) & (np.abs(table[:, 1] - 0.02) < 0.025)
+    box_faces, _ = box_surface(np.array([0.05, 0.05, 0.04]), 0.003)
+    box = box_faces + [-0.1, 0.0, 0.02]
+    return np.vstack([table[~hidden], plate, box]), plate, box
+
+
 def test_the_supports_band_is_as_thick_as_its_noise(box_surface) -> None:
     """Under 0.3 mm of noise a 3 mm plate lying flat beside a box stays, and the table goes (5
     robust sigmas of its points below it: about 1.1 mm); the 5 mm band of a noisy sensor took
@@ -238,14 +256,7 @@ def test_the_supports_band_is_as_thick_as_its_noise(box_surface) -> None:
     from telepick.detector.detector import Detector, _support_band
 
     rng = np.random.default_rng(6)
-    table = _table(rng)
-    table[:, 2] *= 0.3
-    plate_faces, plate_normals = box_surface(np.array([0.08, 0.05, 0.003]), 0.002)
-    plate = plate_faces[plate_normals[:, 2] > -0.5] + [0.05, 0.02, 0.0015]  # as seen from above
-    hidden = (np.abs(table[:, 0] - 0.05) < 0.04) & (np.abs(table[:, 1] - 0.02) < 0.025)
-    tall_faces, _ = box_surface(np.array([0.05, 0.05, 0.04]), 0.003)
-    tall = tall_faces + [-0.1, 0.0, 0.02]
-    scene = np.vstack([table[~hidden], plate, tall])
+    scene, plate, tall = _plate_beside_a_box(box_surface, rng, thickness=0.003, table_noise=0.0003)
     top = plate[plate[:, 2] > 0.0025]
     for sigmas, stays in ((5.0, True), (0.0, False)):
         config = DetectionConfig(visibility=False, cluster_hypotheses=False, support_band_sigmas=sigmas, thin_parts=False)
@@ -268,14 +279,7 @@ def test_a_plate_thinner_than_the_supports_band_stays_where_it_lies_flat(box_sur
     from telepick.detector.detector import Detector
 
     rng = np.random.default_rng(7)
-    table = _table(rng)
-    plate_faces, plate_normals = box_surface(np.array([0.08, 0.05, 0.0035]), 0.002)
-    plate = plate_faces[plate_normals[:, 2] > -0.5] + [0.05, 0.02, 0.00175]  # as seen from above
-    plate += rng.normal(0, 0.001, plate.shape)
-    hidden = (np.abs(table[:, 0] - 0.05) < 0.04) & (np.abs(table[:, 1] - 0.02) < 0.025)
-    tall_faces, _ = box_surface(np.array([0.05, 0.05, 0.04]), 0.003)
-    tall = tall_faces + [-0.1, 0.0, 0.02]
-    scene = np.vstack([table[~hidden], plate, tall])
+    scene, plate, tall = _plate_beside_a_box(box_surface, rng, thickness=0.0035, table_noise=0.001, plate_noise=0.001)
     top = plate[plate[:, 2] > 0.003]
     foot = tall[(tall[:, 2] > 0.001) & (tall[:, 2] < 0.003)]
     for thin in (True, False):

@@ -234,14 +234,11 @@ def test_detect_finds_a_thin_plate_lying_flat_in_its_supports_band(
 
     parts = _plate_and_part(shared_data)
     rng = np.random.default_rng(8)
-    meshes, truth = [], {}
-    for (name, (vertices, triangles)), (x, y) in zip(sorted(parts.items()), ((-0.06, 0.03), (0.08, -0.05)), strict=True):
-        pose = np.eye(4)
-        pose[:3, :3] = Rotation.from_euler("z", rng.uniform(0, 360), degrees=True).as_matrix()
-        pose[:3, 3] = [x, y, -vertices[:, 2].min()]
-        truth[name] = pose
-        placed = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles))
-        meshes.append(placed.transform(pose))
+    truth = _lying_at(parts, ((-0.06, 0.03), (0.08, -0.05)), rng)
+    meshes = [
+        o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(parts[name][0]), o3d.utility.Vector3iVector(parts[name][1]))
+        .transform(pose) for name, pose in truth.items()
+    ]  # fmt: skip
     world = box_world([((0.6, 0.6, 0.02), (0.0, 0.0, -0.01))], *meshes)
     points, _ = ray_cast(world, np.array([0.3, -0.35, 0.55]), noise=lambda t: rng.normal(0, 0.0005 + 0.0015 * t**2))
     scene_file = tmp_path / "view.ply"
@@ -276,19 +273,26 @@ def _sampled_scene(
     files = write_parts(parts, folder)
     rng = np.random.default_rng(seed)
     table_vertices, table_triangles = box_mesh((0.5, 0.5, 0.03))
-    meshes, truth = [(table_vertices - [0, 0, 0.015], table_triangles)], {}
-    for name, (x, y) in zip(sorted(parts)[: len(places)], places, strict=True):
-        vertices, triangles = parts[name]
-        pose = np.eye(4)
-        pose[:3, :3] = Rotation.from_euler("z", rng.uniform(0, 360), degrees=True).as_matrix()
-        pose[:3, 3] = [x, y, -vertices[:, 2].min()]
-        truth[name] = pose
-        meshes.append((vertices @ pose[:3, :3].T + pose[:3, 3], triangles))
+    truth = _lying_at(parts, places, rng)
+    meshes = [(table_vertices - [0, 0, 0.015], table_triangles)]
+    meshes += [(parts[name][0] @ pose[:3, :3].T + pose[:3, 3], parts[name][1]) for name, pose in truth.items()]
     points = np.vstack([sample_surface(v, t, count=int(4e5 * _area(v, t)), seed=i)[0] for i, (v, t) in enumerate(meshes)])
     points += rng.normal(0, 0.0003, points.shape)
     scene_file = folder / "sampled.ply"
     o3d.io.write_point_cloud(str(scene_file), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)))
     return detect_files(scene_file, sorted(files.items())), truth
+
+
+def _lying_at(parts: dict[str, tuple[np.ndarray, np.ndarray]], places: tuple, rng: np.random.Generator) -> dict:
+    """The first parts (by name) resting on the table (z = 0) at ``places``, each turned about z
+    at random: name -> pose."""
+    truth = {}
+    for name, (x, y) in zip(sorted(parts)[: len(places)], places, strict=True):
+        pose = np.eye(4)
+        pose[:3, :3] = Rotation.from_euler("z", rng.uniform(0, 360), degrees=True).as_matrix()
+        pose[:3, 3] = [x, y, -parts[name][0][:, 2].min()]
+        truth[name] = pose
+    return truth
 
 
 def _found_where_put(parts: dict, answer: dict, truth: dict[str, np.ndarray]) -> None:
