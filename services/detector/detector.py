@@ -43,7 +43,7 @@ import dataclasses
 import functools
 import threading
 from collections.abc import Callable, Hashable, Iterable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
@@ -565,6 +565,13 @@ class Detector:
         The Hough generator's coarse poses come first: those off any one-object cluster are
         refined as they are, those on one also start the cluster generator's batched ICP there
         (``from_colour``: see :meth:`scene_descriptors`)."""
+        return self._with_alternatives(scene, template, self._hypotheses(scene, template, from_colour=from_colour))
+
+    def _hypotheses(
+        self, scene: PreparedScene, template: PreparedTemplate, *, from_colour: bool | None = None
+    ) -> list[Found]:
+        """Every generator's verified instances of one template, not yet settled among
+        themselves (:meth:`detect_template` up to :meth:`_with_alternatives`)."""
         c = self.config
         coarse = self._hough_coarse(scene, template, from_colour=from_colour) if c.hough_hypotheses else []
         found = self._hough_instances(scene, template, coarse)
@@ -576,26 +583,42 @@ class Detector:
             found += self._cluster_instances(scene, template, starts)
             if c.packed_hypotheses:
                 found += self._packed_instances(scene, template, found)
-        return self._with_alternatives(scene, template, found)
+        return found
 
     def _threaded_candidates(
         self, scene: PreparedScene, templates: list[PreparedTemplate], workers: int
     ) -> list[Found]:
-        """:meth:`candidates` on ``workers`` threads, a template per job."""
+        """:meth:`candidates` on ``workers`` threads: a job for each template's hypotheses, then
+        one for each instance it keeps."""
         plan = self._colour_plan(scene, templates)
         blas = self.config.blas_threads
 
-        def detect(i: int) -> list[Found]:
+        def hypotheses(i: int) -> list[Found]:
             # The caller holds the BLAS count; re-entered here so a worker never runs outside it.
             with blas_threads(blas):
-                return self.detect_template(scene, templates[i], from_colour=plan[i])
+                return self._kept(templates[i], self._hypotheses(scene, templates[i], from_colour=plan[i]))
 
-        # Dearest first (about its working points, see template_cost), so that the last job to
-        # start is a short one and no thread idles long at the end.
-        order = sorted(range(len(templates)), key=lambda i: (-len(templates[i].points), i))
+        def settled(i: int, instance: Found) -> Found:
+            with blas_threads(blas):
+                return self._settled(scene, templates[i], instance)
+
+        # A template's hypotheses are one job; each kept instance's turns and fits along the
+        # rays are a job of its own, queued as its template's hypotheses come in, so that the
+        # last jobs are short ones and no thread idles long at the end. The hypotheses go
+        # dearest first (about their working points, see template_cost), a template with turns
+        # about a round axis before all: its instances' sweeps come after them (0.1-0.3 s each:
+        # the twin's smallest parts, last by their points, ended a view with two of them).
+        order = sorted(
+            range(len(templates)),
+            key=lambda i: (not len(self._turns(templates[i])[1]), -len(templates[i].points), i),
+        )  # fmt: skip
         with ThreadPoolExecutor(workers, thread_name_prefix="detect") as pool:
-            futures = {i: pool.submit(detect, i) for i in order}
-            return [f for i in range(len(templates)) for f in futures[i].result()]
+            first = {pool.submit(hypotheses, i): i for i in order}
+            jobs: dict[int, list[Future[Found]]] = {}
+            for done in as_completed(first):
+                i = first[done]
+                jobs[i] = [pool.submit(settled, i, instance) for instance in done.result()]
+            return [f for i in range(len(templates)) for f in self._gathered(templates[i], [j.result() for j in jobs[i]])]
 
     def _colour_plan(self, scene: PreparedScene, templates: list[PreparedTemplate]) -> list[bool | None]:
         """Per template, whether its shape-only scene descriptors come from colour SHOT.
@@ -624,19 +647,36 @@ class Detector:
         """One template's instances settled among themselves, each kept one replaced by the best
         of its turns (:meth:`_best_turn`), and, in a single view with a template mesh, fitted
         along the sensor's rays (with no one sensor known, polished on its cluster: :meth:`_polished`)."""
-        c = self.config
-        kept = self.resolve(found)[: c.max_instances]
-        alternatives = np.zeros((0, 4, 4)) if template.alternatives is None else template.alternatives
-        rounds = np.zeros((0, 4, 4)) if template.round_turns is None else template.round_turns
+        kept = self._kept(template, found)
+        return self._gathered(template, [self._settled(scene, template, instance) for instance in kept])
+
+    def _kept(self, template: PreparedTemplate, found: list[Found]) -> list[Found]:
+        """One template's instances settled among themselves: the best ``max_instances``."""
+        return self.resolve(found)[: self.config.max_instances]
+
+    @staticmethod
+    def _turns(template: PreparedTemplate) -> tuple[np.ndarray, np.ndarray]:
+        """The template's near-symmetric turns and its turns about a round axis (none: empty)."""
+        none = np.zeros((0, 4, 4))
+        return (
+            none if template.alternatives is None else template.alternatives,
+            none if template.round_turns is None else template.round_turns,
+        )
+
+    def _settled(self, scene: PreparedScene, template: PreparedTemplate, instance: Found) -> Found:
+        """A kept instance replaced by the best of its turns, fitted along the rays and
+        polished (see :meth:`_with_alternatives`); independent of the template's other ones."""
+        alternatives, rounds = self._turns(template)
         if not len(alternatives) and not len(rounds):
-            return [self._polished(scene, template, self._fit_along_rays(scene, template, f)) for f in kept]
-        out = []
-        for instance in kept:
-            if instance.cluster < 0 or instance.coverage < c.alternative_min_coverage:
-                out.append(self._fit_along_rays(scene, template, instance))  # not one object's cluster: no better twin
-            else:
-                out.append(self._polished(scene, template, self._best_turn(scene, template, instance, alternatives, rounds)))
-        return self.resolve(out)
+            return self._polished(scene, template, self._fit_along_rays(scene, template, instance))
+        if instance.cluster < 0 or instance.coverage < self.config.alternative_min_coverage:
+            return self._fit_along_rays(scene, template, instance)  # not one object's cluster: no better twin
+        return self._polished(scene, template, self._best_turn(scene, template, instance, alternatives, rounds))
+
+    def _gathered(self, template: PreparedTemplate, settled: list[Found]) -> list[Found]:
+        """A template's settled instances, those turned settled among themselves again."""
+        alternatives, rounds = self._turns(template)
+        return self.resolve(settled) if len(alternatives) or len(rounds) else settled
 
     def _polished(self, scene: PreparedScene, template: PreparedTemplate, found: Found) -> Found:
         """``found`` refined once more on its cluster onto the model's faces that are not turned
