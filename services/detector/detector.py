@@ -95,7 +95,7 @@ from .grouping import (
 from .keypoints import harris3d
 from .rayfit import MeshRays, fit_along_rays, ray_cost
 from .surface import downsample, surface_normals
-from .threads import blas_threads, open3d_threads
+from .threads import blas_threads, open3d_threads, own_threads, sharing_cores
 from .viewpoint import bare_viewpoint, lattice_viewpoint, plane_axes, single_viewpoint
 
 __all__ = ["Detector", "Found", "PreparedScene", "PreparedTemplate", "grid_subsample"]
@@ -595,11 +595,11 @@ class Detector:
 
         def hypotheses(i: int) -> list[Found]:
             # The caller holds the BLAS count; re-entered here so a worker never runs outside it.
-            with blas_threads(blas):
+            with blas_threads(blas), sharing_cores():
                 return self._kept(templates[i], self._hypotheses(scene, templates[i], from_colour=plan[i]))
 
         def settled(i: int, instance: Found) -> Found:
-            with blas_threads(blas):
+            with blas_threads(blas), sharing_cores():
                 return self._settled(scene, templates[i], instance)
 
         # A template's hypotheses are one job; each kept instance's turns and fits along the
@@ -1314,7 +1314,7 @@ class Detector:
         """
         moved = transform_points(pose, template.points)
         distance, index = scene.tree.query(
-            moved, distance_upper_bound=distance_m, workers=query_workers(len(moved), self.config.workers)
+            moved, distance_upper_bound=distance_m, workers=query_workers(len(moved), own_threads(self.config.workers))
         )
         found = np.isfinite(distance)
         cos = np.einsum("ij,ij->i", template.normals[found] @ pose[:3, :3].T, scene.normals[index[found]])
@@ -1486,7 +1486,7 @@ class Detector:
         def raw_nearest() -> np.ndarray:
             _, nearest = scene.tree.query(
                 scene.raw.points, distance_upper_bound=self.config.voxel_m,
-                workers=query_workers(len(scene.raw.points), self.config.workers),
+                workers=query_workers(len(scene.raw.points), own_threads(self.config.workers)),
             )
             return nearest  # len(scene.points): far from every working point
 
@@ -1737,7 +1737,7 @@ class Detector:
         # distances) cannot be: a solid hides what is inside it.
         near = self._crop(scene, template, pose, Cloud(scene.points))
         local = transform_points(np.linalg.inv(pose), scene.points[near])
-        d, nearest = template.tree.query(local, workers=query_workers(len(local), c.workers))
+        d, nearest = template.tree.query(local, workers=query_workers(len(local), own_threads(c.workers)))
         signed = np.einsum("ij,ij->i", local - template.points[nearest], template.normals[nearest])
         inside = int(np.count_nonzero((signed < -2 * inlier_m) & (d > 2 * inlier_m)))
         violation = inside / max(inliers, 1)

@@ -25,12 +25,14 @@ import numpy as np
 
 from telepick.fusion.register import se3_exp
 
+from .threads import own_threads
+
 __all__ = ["MeshRays", "RayFit", "fit_along_rays", "ray_cost"]
 
 
 class MeshRays:
     """A mesh (model frame) ready for ray casting (built once per template); ``threads`` per
-    cast (0: every core)."""
+    cast (0: every core; one inside :func:`.threads.sharing_cores`)."""
 
     def __init__(self, vertices: np.ndarray, triangles: np.ndarray, *, threads: int = 0) -> None:
         import open3d as o3d
@@ -50,7 +52,7 @@ class MeshRays:
         rays = np.empty((len(directions), 6), dtype=np.float32)
         rays[:, :3] = origin
         rays[:, 3:] = directions
-        hits = self._scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.threads)
+        hits = self._scene.cast_rays(o3d.core.Tensor(rays), nthreads=own_threads(self.threads))
         return hits["t_hit"].numpy().astype(np.float64), hits["primitive_normals"].numpy().astype(np.float64)
 
 

@@ -7,6 +7,12 @@ products ran ~10x faster on one thread). Scale-out runs one detector per core an
 detection runs with ``DetectionConfig.blas_threads`` threads and restores the count after.
 Where no OpenBLAS is loaded (another BLAS, an unusual build) this does nothing. Open3D's count
 is held the same way (:func:`open3d_threads`).
+
+A detection's template jobs run on threads of their own, one per core: a call inside one that
+could start threads of its own (a ray cast, a large k-d tree query) takes one instead
+(:func:`sharing_cores`, :func:`own_threads`), since the other jobs already hold the other cores
+(ray-cast views of five of the data's meshes on two cores: 5 % less CPU). The scene's
+descriptors, which a job makes for the others that wait on them, keep their threads.
 """
 
 from __future__ import annotations
@@ -18,7 +24,7 @@ from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["blas_threads", "open3d_threads"]
+__all__ = ["blas_threads", "open3d_threads", "own_threads", "sharing_cores"]
 
 # (set, get) entry points of the OpenBLAS builds numpy and scipy ship (64-bit and 32-bit
 # integer interfaces), then a plain OpenBLAS.
@@ -67,6 +73,7 @@ class _Held:
 
 _blas = _Held()
 _open3d = _Held()
+_sharing = threading.local()  # .cores: this thread is one of several that share the cores
 
 
 @contextmanager
@@ -110,3 +117,20 @@ def open3d_threads(count: int) -> AbstractContextManager[None]:
         return [(o3d.utility.set_max_threads, o3d.utility.get_max_threads)]
 
     return _holding(_open3d, count, controls)
+
+
+@contextmanager
+def sharing_cores() -> Iterator[None]:
+    """Run the block as one of several threads that share the cores (a detection's template
+    jobs): :func:`own_threads` is 1 inside it."""
+    before = getattr(_sharing, "cores", False)
+    _sharing.cores = True
+    try:
+        yield
+    finally:
+        _sharing.cores = before
+
+
+def own_threads(count: int) -> int:
+    """The threads a call may start of its own: ``count``, or 1 inside :func:`sharing_cores`."""
+    return 1 if getattr(_sharing, "cores", False) else count
