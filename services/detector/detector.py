@@ -316,7 +316,9 @@ class Detector:
         fine_normals[np.einsum("ij,ij->i", fine_normals, reference) < 0] *= -1
         fine = Cloud(fine.points, None, fine_normals)
         alternatives = near_symmetries(cloud.points, tree, c.alternative_factor, c.max_alternatives) if describe else None
-        rounds = round_turns(cloud.points, tree, c.alternative_factor, c.alternative_round_step_deg) if describe else None
+        rounds = round_turns(
+            cloud.points, tree, c.alternative_factor, c.alternative_round_step_deg, normals=normals_
+        ) if describe else None  # fmt: skip
         try:
             rests = rest_rotations(cloud.points) if c.cluster_hypotheses else None
         except Exception:  # a flat or degenerate template has no hull: principal axes only
@@ -1801,15 +1803,18 @@ def near_symmetries(points: np.ndarray, tree: cKDTree, factor: float, count: int
     return _turns_through(centre, [turns[i] for i in np.argsort(spread, kind="stable")][:count])
 
 
-def round_turns(points: np.ndarray, tree: cKDTree, factor: float, step_deg: float) -> np.ndarray:
-    """Model-frame turns ``(R, 4, 4)`` every ``step_deg`` about a near-round axis, through the
-    centroid, that pass :func:`near_symmetries`' test (quarter turns left out: those are its).
+def round_turns(
+    points: np.ndarray, tree: cKDTree, factor: float, step_deg: float, normals: np.ndarray | None = None
+) -> np.ndarray:
+    """Model-frame turns ``(R, 4, 4)`` every ``step_deg`` about a near-round axis that pass
+    :func:`near_symmetries`' test (quarter turns left out: those are its).
 
     The axis is the first (principal axes, then the model's own) about which all three quarter
-    turns pass that test: a part round but for a small feature (a key, a slot, a notch in its
-    rim) fits a noisy scan about as well turned by any angle about it, and a refinement from a
-    quarter turn off does not turn it as far as the feature sets it (T-LESS part 13: 2 mm of
-    slots inside a 4 cm cylinder).
+    turns through the centroid pass that test: a part round but for a small feature (a key, a
+    slot, a notch in its rim) fits a noisy scan about as well turned by any angle about it, and
+    a refinement from a quarter turn off does not turn it as far as the feature sets it (T-LESS
+    part 13: 2 mm of slots inside a 4 cm cylinder). With ``normals`` the turns are about the
+    line the points turn about onto themselves (:func:`_settled_axis`), not that axis.
     """
     if step_deg <= 0 or factor <= 0 or len(points) < 10:
         return np.zeros((0, 4, 4))
@@ -1821,10 +1826,44 @@ def round_turns(points: np.ndarray, tree: cKDTree, factor: float, step_deg: floa
 
     for axis in _turn_axes(points):
         if all(passes(Rotation.from_rotvec(angle * axis).as_matrix()) for angle in (0.5 * np.pi, np.pi, 1.5 * np.pi)):
+            if normals is not None:
+                axis, centre = _settled_axis(points, normals, axis, centre, factor * diameter)
             angles = np.radians(np.arange(step_deg, 360.0 - 1e-6, step_deg))
             turns = [Rotation.from_rotvec(a * axis).as_matrix() for a in angles if abs(np.sin(2 * a)) > 1e-6]  # not quarter turns
             return _turns_through(centre, [r for r in turns if passes(r)])
     return np.zeros((0, 4, 4))
+
+
+def _settled_axis(
+    points: np.ndarray, normals: np.ndarray, axis: np.ndarray, centre: np.ndarray, reach_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The line a near-round template turns about onto itself: its points turned a quarter
+    turn about ``axis`` through ``centre``, fitted back onto themselves (point-to-plane ICP,
+    pairing within ``reach_m`` then half that); the fit's direction and the point of its line
+    nearest ``centre``. A small feature or the sampling tips the principal axes off the round
+    one (T-LESS part 13: 1.7 degrees, the data's cycloidal disc: 2.2; each fitted to 0.2), and
+    turns about a tipped axis tip the part too: the round sweep's unrefined turns then miss
+    the feature they are to find. As given where the fit turns less than 30 degrees (a round
+    part's identity fits too: no line) or tips the axis beyond 10."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    cloud.normals = o3d.utility.Vector3dVector(normals)
+    turn = _turns_through(centre, [Rotation.from_rotvec(0.5 * np.pi * axis).as_matrix()])[0]
+    with open3d_threads(1):
+        for distance in (reach_m, 0.5 * reach_m):
+            turn = np.asarray(reg.registration_icp(
+                cloud, cloud, distance, turn, reg.TransformationEstimationPointToPlane(),
+                reg.ICPConvergenceCriteria(max_iteration=30),
+            ).transformation)  # fmt: skip
+    if rotation_angle_deg(turn[:3, :3]) < 30.0:
+        return axis, centre
+    fitted, point = _turn_line(turn)
+    if abs(fitted @ axis) < np.cos(np.radians(10.0)):
+        return axis, centre
+    fitted = fitted * np.sign(fitted @ axis)
+    return fitted, point + ((centre - point) @ fitted) * fitted
 
 
 def _turn_axes(points: np.ndarray) -> list[np.ndarray]:
@@ -1841,12 +1880,18 @@ def _turn_spread(points: np.ndarray, centre: np.ndarray, tree: cKDTree, rotation
     return float(np.quantile(np.minimum(d, 1.0), 0.9))
 
 
+def _turn_line(turn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The line a turn (``4 x 4``, a rotation about a line) turns about: its unit direction and
+    a point on it."""
+    axis = Rotation.from_matrix(turn[:3, :3]).as_rotvec()
+    centre = np.linalg.lstsq(np.eye(3) - turn[:3, :3], turn[:3, 3], rcond=None)[0]
+    return axis / np.linalg.norm(axis), centre
+
+
 def _sweep_turns(turn: np.ndarray, step_deg: float) -> np.ndarray:
     """Turns ``(S, 4, 4)`` every ``step_deg`` about the axis of ``turn`` (a turn about a line),
     the first of them none."""
-    axis = Rotation.from_matrix(turn[:3, :3]).as_rotvec()
-    axis /= np.linalg.norm(axis)
-    centre = np.linalg.lstsq(np.eye(3) - turn[:3, :3], turn[:3, 3], rcond=None)[0]  # a point on the line
+    axis, centre = _turn_line(turn)
     angles = np.radians(np.arange(0.0, 360.0 - 1e-6, step_deg))
     return _turns_through(centre, list(Rotation.from_rotvec(np.outer(angles, axis)).as_matrix()))
 

@@ -99,6 +99,44 @@ def test_round_turns_are_every_step_about_a_near_round_axis(box_surface: Callabl
     assert len(round_turns(box, cKDTree(box), 0.05, 30.0)) == 0
 
 
+def test_round_turns_with_normals_are_about_the_line_the_part_turns_about_onto_itself() -> None:
+    """A larger key on a cylinder's rim pulls its centroid a millimetre off its axis: turns
+    through the centroid swing the cylinder by that much. Given the normals, the turns are about
+    the line its points turn about onto themselves: the cylinder's own axis."""
+    from scipy.spatial import cKDTree
+
+    from telepick.detector.detector import round_turns
+
+    rng = np.random.default_rng(0)
+    angle, height = rng.uniform(0, 2 * np.pi, 8000), rng.uniform(-0.02, 0.02, 8000)
+    radius, turn = 0.02 * np.sqrt(rng.uniform(0, 1, 4000)), rng.uniform(0, 2 * np.pi, 4000)
+    top = rng.uniform(size=4000) < 0.5
+    points = np.r_[
+        np.c_[0.02 * np.cos(angle), 0.02 * np.sin(angle), height],  # the side
+        np.c_[radius * np.cos(turn), radius * np.sin(turn), np.where(top, 0.02, -0.02)],  # the caps
+        rng.uniform([0.02, -0.003, 0.008], [0.026, 0.003, 0.02], (600, 3)),  # the key
+    ] + [0.1, 0.0, 0.0]  # fmt: skip
+    normals = np.r_[
+        np.c_[np.cos(angle), np.sin(angle), np.zeros(8000)],
+        np.c_[np.zeros((4000, 2)), np.where(top, 1.0, -1.0)],
+        np.tile([1.0, 0.0, 0.0], (600, 1)),  # (its outer face's)
+    ]  # fmt: skip
+
+    def off_axis_m(turns: np.ndarray) -> float:
+        """How far the first turn's line passes from the cylinder's axis (x = 0.1, y = 0)."""
+        axis = Rotation.from_matrix(turns[0, :3, :3]).as_rotvec()
+        axis /= np.linalg.norm(axis)
+        assert abs(axis[2]) > np.cos(np.radians(0.5))
+        point = np.linalg.lstsq(np.eye(3) - turns[0, :3, :3], turns[0, :3, 3], rcond=None)[0] - [0.1, 0.0, 0.0]
+        return float(np.linalg.norm(point - (point @ axis) * axis))
+
+    through_centroid = round_turns(points, cKDTree(points), 0.05, 30.0)
+    settled = round_turns(points, cKDTree(points), 0.05, 30.0, normals=normals)
+    assert len(settled) == len(through_centroid) == 8
+    assert off_axis_m(through_centroid) > 8e-4
+    assert off_axis_m(settled) < 1e-4
+
+
 def test_the_pose_that_fits_the_cluster_best_stays_however_the_view_ranks_it(box_surface: Callable) -> None:
     """The view evidence ranks poses that fit about as well; the best fit by share is kept on
     as well (``share_kept``), second: a noisy view can rank a flip above it."""
