@@ -667,13 +667,19 @@ class Detector:
 
     def _settled(self, scene: PreparedScene, template: PreparedTemplate, instance: Found) -> Found:
         """A kept instance replaced by the best of its turns, fitted along the rays and
-        polished (see :meth:`_with_alternatives`); independent of the template's other ones."""
+        polished (see :meth:`_with_alternatives`); independent of the template's other ones.
+        One that shares its cluster with others tries only its turns about a round axis (a
+        flip's points would be its neighbours' too), on what lies in its round hull."""
         alternatives, rounds = self._turns(template)
         if not len(alternatives) and not len(rounds):
             return self._polished(scene, template, self._fit_along_rays(scene, template, instance))
-        if instance.cluster < 0 or instance.coverage < self.config.alternative_min_coverage:
-            return self._fit_along_rays(scene, template, instance)  # not one object's cluster: no better twin
-        return self._polished(scene, template, self._best_turn(scene, template, instance, alternatives, rounds))
+        if instance.cluster >= 0 and instance.coverage >= self.config.alternative_min_coverage:  # its own cluster
+            cluster = self._segments(scene)[instance.cluster]  # the first segments are the clusters
+            return self._polished(scene, template, self._best_turn(scene, template, instance, alternatives, rounds, cluster))
+        if len(rounds):  # beside others: its turns about the round axis, on what lies where those turns do
+            hull = self._round_hull(scene, template, instance, rounds)
+            return self._best_turn(scene, template, instance, np.zeros((0, 4, 4)), rounds, hull)
+        return self._fit_along_rays(scene, template, instance)  # not one object's cluster: no better twin
 
     def _gathered(self, template: PreparedTemplate, settled: list[Found]) -> list[Found]:
         """A template's settled instances, those turned settled among themselves again."""
@@ -711,13 +717,14 @@ class Detector:
 
     def _best_turn(
         self, scene: PreparedScene, template: PreparedTemplate, instance: Found, alternatives: np.ndarray,
-        rounds: np.ndarray,
+        rounds: np.ndarray, cluster: Segment,
     ) -> Found:
-        """The best explanation of an instance's cluster among its near-symmetric turns (itself
-        refined again among them: the turns are refined on its cluster alone, and a pose from
-        another fit is not weighed against them as it is), then among the kept one's turns
-        about a near-round axis (``rounds``, the template's ``round_turns``); fitted along the
-        sensor's rays where the template has a mesh.
+        """The best explanation of an instance's cluster (``cluster``: its own, or what lies in
+        its round hull, :meth:`_round_hull`) among its near-symmetric turns (itself refined
+        again among them: the turns are refined on its cluster alone, and a pose from another
+        fit is not weighed against them as it is), then among the kept one's turns about a
+        near-round axis (``rounds``, the template's ``round_turns``); fitted along the sensor's
+        rays where the template has a mesh.
 
         Near-symmetric parts (a face flipped, a quarter turn) fit a noisy view almost as well.
         The turns about a round axis come second, about the turn kept: weighed with a flip's
@@ -727,7 +734,6 @@ class Detector:
         c = self.config
         # Refined on the instance's cluster alone: the box around a part in a packed scene also
         # holds its neighbours, which pull the turned pose off.
-        cluster = self._segments(scene)[instance.cluster]  # the first segments are the clusters
 
         def turned(start: Found, turns: Iterable[np.ndarray]) -> list[Found]:
             """``start`` turned by each turn, refined and verified: those still on its cluster."""
@@ -1556,6 +1562,23 @@ class Detector:
                 picked.append(int(i))
         return list(turns[picked[1:]])
 
+    def _round_hull(self, scene: PreparedScene, template: PreparedTemplate, found: Found, rounds: np.ndarray) -> Segment:
+        """The working points within ``inlier_m`` (widened with the noise) of the solid the
+        posed template sweeps turning about its round axis (that of ``rounds``): what an
+        instance that shares its cluster with others weighs its turns about that axis on. Its
+        neighbours lie outside that solid, though inside its box (the twin's cluttered views,
+        seeds 0-7: T-LESS part 30 beside others kept as first fitted twice off, and the T-LESS
+        part 06 it leaned on then not found twice; weighed on this, all four right)."""
+        pose = found.scene_from_model
+        near = self._crop(scene, template, pose, Cloud(scene.points))
+        margin = self.config.inlier_m * self._noise_factor(scene, template, pose)
+        axis, centre = _turn_line(rounds[0])
+        local = transform_points(np.linalg.inv(pose), scene.points[near])
+        inside = within_round_solid(template.points, axis, centre, local, margin, self.config.voxel_m)
+        members = near[inside]
+        extent = float(np.linalg.norm(np.ptp(scene.points[members], axis=0))) if len(members) else 0.0
+        return Segment(members, extent, frozenset({-1}), len(members))
+
     def _surface_residuals(
         self, scene: PreparedScene, template: PreparedTemplate, found: Found, members: np.ndarray
     ) -> np.ndarray:
@@ -1886,6 +1909,31 @@ def _turn_line(turn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     axis = Rotation.from_matrix(turn[:3, :3]).as_rotvec()
     centre = np.linalg.lstsq(np.eye(3) - turn[:3, :3], turn[:3, 3], rcond=None)[0]
     return axis / np.linalg.norm(axis), centre
+
+
+def within_round_solid(
+    model: np.ndarray, axis: np.ndarray, centre: np.ndarray, points: np.ndarray, margin_m: float, step_m: float
+) -> np.ndarray:
+    """Which ``points`` (model frame) lie within ``margin_m`` of the solid that the ``model``'s
+    points sweep turning about the line (``axis`` through ``centre``)."""
+
+    def along_and_off(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        along = (p - centre) @ axis
+        return along, np.linalg.norm(p - centre - np.outer(along, axis), axis=1)
+
+    along, off = along_and_off(model)
+    start = along.min() - margin_m
+    slices = int((along.max() + margin_m - start) // step_m) + 1
+    radius = np.full(slices, -np.inf)
+    np.maximum.at(radius, ((along - start) // step_m).astype(np.int64), off)
+    reach = int(np.ceil(margin_m / step_m))
+    padded = np.pad(radius, reach, constant_values=-np.inf)
+    radius = np.max([padded[i : i + slices] for i in range(2 * reach + 1)], axis=0)
+    along, off = along_and_off(points)
+    index = np.floor((along - start) / step_m).astype(np.int64)
+    inside = (index >= 0) & (index < slices)
+    inside[inside] = off[inside] <= radius[index[inside]] + margin_m
+    return inside
 
 
 def _sweep_turns(turn: np.ndarray, step_deg: float) -> np.ndarray:

@@ -504,3 +504,29 @@ def test_obj_30_keeps_its_turn_in_a_fused_scan(mssd_of_found: Callable) -> None:
     vertices, triangles = read_mesh(asset_path(object_catalogue()[part.name]))
     errors = mssd_of_found(detector.detect(prepared, templates), part.world_from_object, vertices, triangles, part.name)
     assert errors and min(errors) < 0.1 * part_diameter(vertices), errors
+
+
+def test_within_round_solid_is_what_a_part_sweeps_about_its_axis() -> None:
+    """A stepped cylinder (2 cm radius up to 2 cm high, 1 cm above that) sampled on one side
+    only still sweeps the whole stepped solid about its axis: a point opposite the samples is
+    inside where the radius there holds it, outside beyond that radius or the ends by more than
+    the margin."""
+    from telepick.detector.detector import within_round_solid
+
+    rng = np.random.default_rng(0)
+    turn, height = rng.uniform(0, 0.5, 4000), rng.uniform(0, 0.04, 4000)  # one side: 0-30 degrees
+    radius = np.where(height < 0.02, 0.02, 0.01)
+    model = np.c_[radius * np.cos(turn), radius * np.sin(turn), height] + [0.1, 0.0, 0.0]
+    axis, centre = np.array([0.0, 0.0, 1.0]), np.array([0.1, 0.0, 0.0])
+    opposite = np.array([
+        [-0.015, 0.0, 0.01],  # inside the wide step
+        [-0.015, 0.0, 0.03],  # beside the narrow step by 5 mm
+        [-0.011, 0.0, 0.03],  # beside it within the margin
+        [-0.0215, 0.0, 0.01],  # beyond the wide step, within the margin
+        [-0.024, 0.0, 0.01],  # beyond it
+        [0.0, 0.0, 0.0415],  # above the top, within the margin
+        [0.0, 0.0, 0.046],  # above it
+        [0.0, 0.0, -0.004],  # below the bottom
+    ]) + centre  # fmt: skip
+    inside = within_round_solid(model, axis, centre, opposite, 0.002, 0.001)
+    assert inside.tolist() == [True, False, True, True, False, True, False, False]

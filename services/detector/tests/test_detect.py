@@ -127,16 +127,12 @@ def test_detect_sets_a_part_round_but_for_its_slots_at_its_own_turn(
     assert rotation_deg < 3.0 and translation_m < 0.002, (rotation_deg, translation_m)
 
 
-@pytest.mark.parametrize("seed", [1, 2])
-def test_a_disc_whose_features_nearly_repeat_is_set_at_its_own_turn(shared_data: Path, seed: int) -> None:
-    """The data's cycloidal disc (6.5 cm; turned by any angle about its axis it lies within
-    1 mm of itself on average, nearest every 60 degrees) lying flat on a sampled table at
-    0.5 mm of noise: found at its own turn about the axis (``round_sweep_step_deg``: the
-    closest of every 2 degrees, unrefined, then refined and weighed; with only the 30-degree
-    turns both seeds fail)."""
+def _disc_on_a_table(shared_data: Path, seed: int, beside: np.ndarray | None = None) -> tuple:
+    """The data's cycloidal disc (7 cm across), its template and a sampled table at 0.5 mm of
+    noise with the disc lying flat on it at a random turn (and the points ``beside``, if any):
+    ``(vertices, triangles, its truth, what the detector found)``."""
     from scipy.spatial.transform import Rotation
 
-    from telepick.detector.bench import mssd, symmetries
     from telepick.detector.config import DetectionConfig, part_diameter
     from telepick.detector.detector import Detector
     from telepick.objectdb.files import sample_surface
@@ -152,10 +148,44 @@ def test_a_disc_whose_features_nearly_repeat_is_set_at_its_own_turn(shared_data:
     truth[:3, :3] = Rotation.from_euler("z", rng.uniform(0, 360), degrees=True).as_matrix()
     truth[:3, 3] = [0.0, 0.0, -vertices[:, 2].min()]
     disc = sample_surface(vertices @ truth[:3, :3].T + truth[:3, 3], triangles, count=12000, seed=seed + 5)[0]
-    grid = np.arange(-0.15, 0.15, 0.002)
+    grid = np.arange(-0.15, 0.2, 0.002)
     table = np.c_[np.stack(np.meshgrid(grid, grid), axis=-1).reshape(-1, 2), np.zeros(grid.size**2)]
-    points = np.vstack([disc, table])
+    points = np.vstack([disc, table] + ([] if beside is None else [beside]))
     found = detector.detect(detector.prepare_scene(points + rng.normal(0, 0.0005, points.shape)), [template])
+    return vertices, triangles, truth, found
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_a_disc_whose_features_nearly_repeat_is_set_at_its_own_turn(shared_data: Path, seed: int) -> None:
+    """The data's cycloidal disc (6.5 cm; turned by any angle about its axis it lies within
+    1 mm of itself on average, nearest every 60 degrees) lying flat on a sampled table at
+    0.5 mm of noise: found at its own turn about the axis (``round_sweep_step_deg``: the
+    closest of every 2 degrees, unrefined, then refined and weighed; with only the 30-degree
+    turns both seeds fail)."""
+    from telepick.detector.bench import mssd, symmetries
+    from telepick.detector.config import part_diameter
+
+    vertices, triangles, truth, found = _disc_on_a_table(shared_data, seed)
     assert len(found) == 1
     turns = symmetries(vertices, triangles)
     assert mssd(vertices, found[0].scene_from_model, truth, turns) < 0.02 * part_diameter(vertices)
+
+
+@pytest.mark.parametrize("seed", [4, 6])
+def test_a_disc_touching_a_box_is_set_at_its_own_turn(shared_data: Path, seed: int) -> None:
+    """The disc as above with a 6 cm box 1 mm off its rim: one cluster holds both, so the disc
+    has no cluster of its own to weigh its turns on; they are weighed on what lies within the
+    solid it sweeps about its axis (``Detector._round_hull``; kept as first fitted, these
+    seeds came out 0.05 and 0.43 x its diameter off; over seeds 0-7, 5 within 0.02 x against 2)."""
+    from telepick.detector.bench import mssd, symmetries
+    from telepick.detector.config import part_diameter
+    from telepick.objectdb.files import sample_surface
+
+    o3d = pytest.importorskip("open3d")
+    box = o3d.geometry.TriangleMesh.create_box(0.06, 0.06, 0.04).translate([0.036, -0.03, 0.0])  # 1 mm off its rim
+    beside = sample_surface(np.asarray(box.vertices), np.asarray(box.triangles), count=8000, seed=seed)[0]
+    vertices, triangles, truth, found = _disc_on_a_table(shared_data, seed, beside)
+    assert found and all(f.cluster == -1 for f in found)  # the disc's cluster holds the box too
+    turns = symmetries(vertices, triangles)
+    best = min(mssd(vertices, f.scene_from_model, truth, turns) for f in found)
+    assert best < 0.02 * part_diameter(vertices)
