@@ -1577,7 +1577,7 @@ class Detector:
         inside = within_round_solid(template.points, axis, centre, local, margin, self.config.voxel_m)
         members = near[inside]
         extent = float(np.linalg.norm(np.ptp(scene.points[members], axis=0))) if len(members) else 0.0
-        return Segment(members, extent, frozenset({-1}), len(members))
+        return Segment(members, extent, frozenset({-1}), len(members))  # (its size seeds its samples)
 
     def _surface_residuals(
         self, scene: PreparedScene, template: PreparedTemplate, found: Found, members: np.ndarray
@@ -1915,7 +1915,8 @@ def within_round_solid(
     model: np.ndarray, axis: np.ndarray, centre: np.ndarray, points: np.ndarray, margin_m: float, step_m: float
 ) -> np.ndarray:
     """Which ``points`` (model frame) lie within ``margin_m`` of the solid that the ``model``'s
-    points sweep turning about the line (``axis`` through ``centre``)."""
+    points sweep turning about the line (``axis`` through ``centre``): its radius along the
+    line in slices ``step_m`` thick, each the largest of those within ``margin_m`` of it."""
 
     def along_and_off(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         along = (p - centre) @ axis
