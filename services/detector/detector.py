@@ -734,10 +734,10 @@ class Detector:
         flipped T-LESS part 30 in the twin's fused scan 3, by 1 %).
         """
         c = self.config
-        # Refined on the instance's cluster alone: the box around a part in a packed scene also
-        # holds its neighbours, which pull the turned pose off.
         steps = rounds[:0] if swept_only else rounds  # the turns every alternative_round_step_deg
 
+        # Refined on the instance's cluster alone: the box around a part in a packed scene also
+        # holds its neighbours, which pull the turned pose off.
         def turned(start: Found, turns: Iterable[np.ndarray]) -> list[Found]:
             """``start`` turned by each turn, refined and verified: those still on its cluster."""
             held = []
@@ -1925,14 +1925,15 @@ def within_round_solid(
         along = (p - centre) @ axis
         return along, np.linalg.norm(p - centre - np.outer(along, axis), axis=1)
 
+    from scipy import ndimage
+
     along, off = along_and_off(model)
     start = along.min() - margin_m
     slices = int((along.max() + margin_m - start) // step_m) + 1
     radius = np.full(slices, -np.inf)
     np.maximum.at(radius, ((along - start) // step_m).astype(np.int64), off)
     reach = int(np.ceil(margin_m / step_m))
-    padded = np.pad(radius, reach, constant_values=-np.inf)
-    radius = np.max([padded[i : i + slices] for i in range(2 * reach + 1)], axis=0)
+    radius = ndimage.maximum_filter1d(radius, 2 * reach + 1, mode="constant", cval=-np.inf)
     along, off = along_and_off(points)
     index = np.floor((along - start) / step_m).astype(np.int64)
     inside = (index >= 0) & (index < slices)

@@ -105,7 +105,7 @@ def test_round_turns_with_normals_are_about_the_line_the_part_turns_about_onto_i
     the line its points turn about onto themselves: the cylinder's own axis."""
     from scipy.spatial import cKDTree
 
-    from telepick.detector.detector import round_turns
+    from telepick.detector.detector import _turn_line, round_turns
 
     rng = np.random.default_rng(0)
     angle, height = rng.uniform(0, 2 * np.pi, 8000), rng.uniform(-0.02, 0.02, 8000)
@@ -124,10 +124,9 @@ def test_round_turns_with_normals_are_about_the_line_the_part_turns_about_onto_i
 
     def off_axis_m(turns: np.ndarray) -> float:
         """How far the first turn's line passes from the cylinder's axis (x = 0.1, y = 0)."""
-        axis = Rotation.from_matrix(turns[0, :3, :3]).as_rotvec()
-        axis /= np.linalg.norm(axis)
+        axis, point = _turn_line(turns[0])
         assert abs(axis[2]) > np.cos(np.radians(0.5))
-        point = np.linalg.lstsq(np.eye(3) - turns[0, :3, :3], turns[0, :3, 3], rcond=None)[0] - [0.1, 0.0, 0.0]
+        point = point - [0.1, 0.0, 0.0]
         return float(np.linalg.norm(point - (point @ axis) * axis))
 
     through_centroid = round_turns(points, cKDTree(points), 0.05, 30.0)

@@ -157,7 +157,7 @@ def _disc_on_a_table(shared_data: Path, seed: int, beside: np.ndarray | None = N
 
 @pytest.mark.parametrize("seed", [1, 2])
 def test_a_disc_whose_features_nearly_repeat_is_set_at_its_own_turn(shared_data: Path, seed: int) -> None:
-    """The data's cycloidal disc (6.5 cm; turned by any angle about its axis it lies within
+    """The data's cycloidal disc (7 cm; turned by any angle about its axis it lies within
     1 mm of itself on average, nearest every 60 degrees) lying flat on a sampled table at
     0.5 mm of noise: found at its own turn about the axis (``round_sweep_step_deg``: the
     closest of every 2 degrees, unrefined, then refined and weighed; with only the 30-degree
