@@ -104,6 +104,7 @@ __all__ = ["Detector", "Found", "PreparedScene", "PreparedTemplate", "grid_subsa
 # Template costs in units of one working point's detection (see Detector.template_cost).
 DETECT_FIXED = 1800.0
 PREPARE_FACTOR = 0.45
+ROUND_EXTRA = 3800.0
 
 _T = TypeVar("_T")
 _LOCKS = "locks"  # the key of a cache's per-key locks (see _once)
@@ -334,21 +335,30 @@ class Detector:
     def template_cost(self, points: np.ndarray) -> float:
         """Relative work of one template in a request (for sharing requests by cost, not count).
 
-        Measured on the twin's parts (8 templates, 0.5-3k working points, five single views, CPU
-        time): detecting one costs about ``DETECT_FIXED + M`` (``M`` its points at the working
-        voxel; the scene's descriptors apart: the refinements and verifications of a few dozen
-        poses are most of it, whatever the template's size) and preparing it about
+        Measured on the twin's parts (8 templates, 0.5-3k working points, CPU time, each
+        template alone in four five-part views: the bench's scale-out scenes): detecting one
+        costs about ``DETECT_FIXED + M`` (``M`` its points at the working voxel; the scene's
+        descriptors apart: the refinements and verifications of a few dozen poses are most of
+        it, whatever the template's size), ``ROUND_EXTRA`` more for a template round about an
+        axis (its instances' turns about it and their sweep: T-LESS parts 04 and 30, the twin's
+        smallest, cost 0.9-1.5 s where the others cost 0.5-0.75), and preparing it about
         ``PREPARE_FACTOR * M * (support / 2 cm)^2`` (a descriptor at every point, each over its
-        support's neighbours); both are counted, as a first request pays both. Within about 20%
-        of the measured times for 7 of the 8 parts. Cheap: one down-sampling, no normals.
+        support's neighbours); all are counted, as a first request pays them all (a least-squares
+        fit of the three terms and a constant: 2080, 0.44 and 3850 working points' worth). Without
+        the round term the two round parts were costed at half their time, and the bench's
+        10-template request split 1.82x on two instances' CPU where its times allowed 1.99x (1.96x
+        with it). Cheap: one down-sampling, no normals, the round axis's turns tested on the points.
         """
         points = np.asarray(points, dtype=np.float64)
         if len(points) == 0:
             return DETECT_FIXED
-        cloud = downsample(points, self.config.voxel_m)
+        c = self.config
+        cloud = downsample(points, c.voxel_m)
         m = len(cloud.points)
         radius, _ = self._radii(float(np.linalg.norm(cloud.points.max(axis=0) - cloud.points.min(axis=0))))
-        return float(DETECT_FIXED + m + PREPARE_FACTOR * m * (radius / 0.02) ** 2)
+        # The axis is tested as prepare_template tests it, without the normals that only settle its line.
+        rounds = round_turns(cloud.points, cKDTree(cloud.points), c.alternative_factor, c.alternative_round_step_deg)
+        return float(DETECT_FIXED + m + PREPARE_FACTOR * m * (radius / 0.02) ** 2 + (ROUND_EXTRA if len(rounds) else 0.0))
 
     @_blas
     def prepare_scene(

@@ -12,9 +12,9 @@
 
 Scale-out: the instance that gets a request (a new model, an ``initialize``) is its coordinator.
 It finds the live instances through their worker tokens, deals the request's templates out by
-cost (each template's ``Detector.template_cost``, from its size and descriptor support: the
-dearest first, each to the instance with the least work so far, then evened out by moves and
-swaps: ``sharing.deal``; sorted names, sorted instances, itself included), sends each peer its
+cost (each template's ``Detector.template_cost``, from its size, its descriptor support and
+whether it is round about an axis: the dearest first, each to the instance with the least work
+so far, then evened out by moves and swaps: ``sharing.deal``; sorted names, sorted instances, itself included), sends each peer its
 share and the request's working voxel (finer for small templates: ``DetectionConfig.for_parts``,
 from all of the request's) and works on its own meanwhile. A peer's reply holds its share's
 per-template instances before conflicts between templates are settled; the coordinator

@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 from telepick import keys
 from telepick.bus import InMemoryBus, Request
 from telepick.detector.config import DetectionConfig, DetectorSettings, part_diameter
-from telepick.detector.detector import Detector
+from telepick.detector.detector import ROUND_EXTRA, Detector
 from telepick.detector.service import deal, run
 from telepick.messages import Detections, ObjectTemplate, PointCloud
 from telepick.messages.detector import DetectRequest
@@ -117,6 +117,20 @@ def test_template_cost_grows_with_size_and_support() -> None:
     large = rng.uniform(-0.07, 0.07, (4000, 3))  # more working points and a larger support
     assert 0 < detector.template_cost(small) < detector.template_cost(large)
     assert detector.template_cost(np.zeros((0, 3))) > 0
+
+
+@pytest.mark.parametrize("name", ["tless_obj_30", "tless_obj_23"])
+def test_template_cost_counts_a_round_axis_where_preparation_finds_one(name: str) -> None:
+    """A part round about an axis (T-LESS 30) costs ROUND_EXTRA more, for its instances'
+    turns about it and their sweep; one that is not (T-LESS 23) nothing more: as its prepared
+    form has those turns or not."""
+    vertices, triangles = read_mesh(asset_path(object_catalogue()[name]))
+    points, normals, _ = sample_surface(vertices, triangles, count=12000, seed=1)
+    detector = Detector()
+    extra = detector.template_cost(points) - Detector(DetectionConfig(alternative_round_step_deg=0)).template_cost(points)
+    rounds = detector.prepare_template(name, points, normals=normals).round_turns
+    assert extra == pytest.approx(ROUND_EXTRA if name == "tless_obj_30" else 0.0)
+    assert extra == pytest.approx(ROUND_EXTRA if len(rounds) else 0.0)
 
 
 def test_a_new_model_is_detected_and_the_latest_answers_queries(tmp_path: Path, data) -> None:  # noqa: ANN001
