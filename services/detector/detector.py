@@ -679,17 +679,34 @@ class Detector:
         """A kept instance replaced by the best of its turns, fitted along the rays and
         polished (see :meth:`_with_alternatives`); independent of the template's other ones.
         One that shares its cluster with others tries only its sweep's turns about a round axis
-        (a flip's points would be its neighbours' too), on what lies in its round hull."""
+        (a flip's points would be its neighbours' too), on what lies in its round hull, and is
+        refitted on its crop where no one sensor is known (:meth:`_refit_on_crop`)."""
         alternatives, rounds = self._turns(template)
-        if not len(alternatives) and not len(rounds):
-            return self._polished(scene, template, self._fit_along_rays(scene, template, instance))
         if instance.cluster >= 0 and instance.coverage >= self.config.alternative_min_coverage:  # its own cluster
+            if not len(alternatives) and not len(rounds):
+                return self._polished(scene, template, self._fit_along_rays(scene, template, instance))
             cluster = self._segments(scene)[instance.cluster]  # the first segments are the clusters
             return self._polished(scene, template, self._best_turn(scene, template, instance, alternatives, rounds, cluster))
         if len(rounds):  # beside others: its turns about the round axis, on what lies where those turns do
             hull = self._round_hull(scene, template, instance, rounds)
-            return self._best_turn(scene, template, instance, np.zeros((0, 4, 4)), rounds, hull, swept_only=True)
-        return self._fit_along_rays(scene, template, instance)  # not one object's cluster: no better twin
+            settled = self._best_turn(scene, template, instance, np.zeros((0, 4, 4)), rounds, hull, swept_only=True)
+        else:
+            settled = self._fit_along_rays(scene, template, instance)  # not one object's cluster: no better twin
+        return self._refit_on_crop(scene, template, settled)
+
+    def _refit_on_crop(self, scene: PreparedScene, template: PreparedTemplate, found: Found) -> Found:
+        """``found`` (beside others: no cluster of its own) refined again by the crop's LM-ICP
+        (:meth:`_refine`: damped, coarse to fine, its neighbours' points beyond its kernel) where
+        no one sensor is known to fit it along the rays (a fused scan, or bare points whose
+        sensor was only searched for), and kept where that explains the scene better
+        (:meth:`_choice`) (``crop_refit``). Its point-to-plane fits, on a few side faces
+        between its neighbours, can leave it turned: a 48 x 44 x 17 mm block lying between
+        others in a fused scan stayed 10 degrees off about the vertical, and this fit set it
+        within 1 (made-up parts' fused scans, seeds 0-15: 66 -> 67 of 72)."""
+        if not self.config.crop_refit or (scene.viewpoint is not None and not scene.viewpoint_searched):
+            return found
+        refitted = self._verify(scene, template, self._refine(scene, template, found.scene_from_model), lenient=found.lenient)
+        return refitted if refitted is not None and self._choice(refitted) > self._choice(found) else found
 
     def _gathered(self, template: PreparedTemplate, settled: list[Found]) -> list[Found]:
         """A template's settled instances, those turned settled among themselves again."""

@@ -181,6 +181,20 @@ def test_a_fused_scans_parts_are_fitted_to_what_was_seen_from_above(tmp_path: Pa
     assert translations.max() < 0.002 and translations.mean() < 0.0015, translations
 
 
+def test_a_part_beside_others_in_a_fused_scan_is_refitted_on_its_crop(tmp_path: Path) -> None:
+    """Made-up fused scan 12, bare points: its 48 x 44 x 17 mm block lies beside the others, in
+    no cluster of its own, and its point-to-plane fits on its few side faces left it 10 degrees
+    off about the vertical (0.15 of its diameter); the crop's LM-ICP explains the scene better
+    and is kept (``crop_refit``): all three blocks found, that one within 2 degrees."""
+    scene, parts, _, answer = unseen_scene("fused", 12, tmp_path)
+    found, syms, result = _scored(scene, parts, answer)
+    assert result["correct"] == result["truth"] == result["detections"] == 3, answer
+    [block] = [o for o in scene.objects if np.ptp(parts[o.name][0], axis=0).min() < 0.02]
+    [pose] = [p for n, p in found if n == block.name]
+    translation, rotation = _errors(pose, _closest_symmetric(pose, block.world_from_object, parts[block.name][0], syms[block.name]))
+    assert translation < 0.002 and rotation < 2.0, (translation, rotation)
+
+
 def test_detect_finds_a_flat_part_lying_in_the_supports_noisy_band(tmp_path: Path) -> None:
     """View 4's cross is 11 mm high: the table's noise tail above its band is fitted as a second
     layer 7 mm up whose band holds the cross too; the cross fills its cells there, stays, and is
