@@ -699,10 +699,10 @@ class Detector:
         (:meth:`_refine`: damped, coarse to fine, its neighbours' points beyond its kernel) where
         no one sensor is known to fit it along the rays (a fused scan, or bare points whose
         sensor was only searched for), and kept where that explains the scene better
-        (:meth:`_choice`) (``crop_refit``). Its point-to-plane fits, on a few side faces
+        (:meth:`_choice`; ``crop_refit``). Its point-to-plane fits, on a few side faces
         between its neighbours, can leave it turned: a 48 x 44 x 17 mm block lying between
         others in a fused scan stayed 10 degrees off about the vertical, and this fit set it
-        within 1 (made-up parts' fused scans, seeds 0-15: 66 -> 67 of 72)."""
+        within 1 degree (made-up parts' fused scans, seeds 0-15: 66 -> 67 of 72)."""
         if not self.config.crop_refit or (scene.viewpoint is not None and not scene.viewpoint_searched):
             return found
         refitted = self._verify(scene, template, self._refine(scene, template, found.scene_from_model), lenient=found.lenient)
