@@ -1024,7 +1024,8 @@ class Detector:
         ``packed_seed_spacing_m`` apart, ranked by :func:`occupancy_support`; the best
         ``packed_climb`` climb that grid (:func:`climb_on_occupancy`). The best ``packed_refine``
         that differ (and lie away from the ``known`` instances, which the other generators
-        found) are fitted onto the scene, verified, and fitted at last on the scene points they
+        found, or are turned from them by ``packed_distinct_deg`` or more: a known pose turned
+        wrongly would leave no start near the right one) are fitted onto the scene, verified, and fitted at last on the scene points they
         explain; each also turned about the support's normal by the multiples of 1/``packed_turns``
         of a turn (the grid ranks a part turned half round about as high: it fills much the same
         cells), the best of those staying. The ``known`` instances on the cluster are fitted so
@@ -1036,12 +1037,16 @@ class Detector:
         # diameter is: an L-shaped part's own cluster reaches 1.2 x it, and is tried as one too).
         several = c.cluster_extent_factor * template.diameter_m
         apart = 0.25 * template.diameter_m
-        taken = np.array([f.scene_from_model[:3, 3] for f in known]).reshape(-1, 3)
+        taken = np.array([f.scene_from_model for f in known]).reshape(-1, 4, 4)
+        turned_cos = 1 + 2 * np.cos(np.radians(c.packed_distinct_deg))
 
-        def away(poses: np.ndarray) -> np.ndarray:  # from what the other generators found
+        def away(poses: np.ndarray) -> np.ndarray:  # from what the other generators found, or turned from it
+            # (a 95 mm tee beside others: Hough's pose of it, 122 degrees off and 30 mm away, blocked every start on it)
             if not len(taken):
                 return poses
-            return poses[np.linalg.norm(poses[:, None, :3, 3] - taken[None], axis=2).min(axis=1) > apart]
+            near = np.linalg.norm(poses[:, None, :3, 3] - taken[None, :, :3, 3], axis=2) <= apart
+            alike = np.einsum("pij,kij->pk", poses[:, :3, :3], taken[:, :3, :3]) > turned_cos
+            return poses[~(near & alike).any(axis=1)]
 
         points, normals = self._facing_points(template)
         centre = template.points.mean(axis=0)

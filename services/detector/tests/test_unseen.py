@@ -195,6 +195,21 @@ def test_a_part_beside_others_in_a_fused_scan_is_refitted_on_its_crop(tmp_path: 
     assert translation < 0.002 and rotation < 2.0, (translation, rotation)
 
 
+def test_a_part_beside_others_is_found_where_another_generator_turned_it_wrongly(tmp_path: Path) -> None:
+    """Made-up cluttered view 7: a 95 x 97 mm tee lies upside down among four other parts, in
+    one cluster with them. Hough's pose of it is 122 degrees off and 30 mm away, and it kept
+    every start of the packed generator (on the grid of the cluster's cells) from the tee;
+    starts near a known pose but turned from it are tried now, and the tee is found within 2 mm
+    and 2 degrees."""
+    scene, parts, _, answer = unseen_scene("cluttered", 7, tmp_path)
+    found, syms, _ = _scored(scene, parts, answer)
+    [tee] = [o for o in scene.objects if np.ptp(parts[o.name][0], axis=0)[:2].min() > 0.09]
+    poses = [p for n, p in found if n == tee.name]
+    assert len(poses) == 1, answer
+    translation, rotation = _errors(poses[0], _closest_symmetric(poses[0], tee.world_from_object, parts[tee.name][0], syms[tee.name]))
+    assert translation < 0.002 and rotation < 2.0, (translation, rotation)
+
+
 def test_detect_finds_a_flat_part_lying_in_the_supports_noisy_band(tmp_path: Path) -> None:
     """View 4's cross is 11 mm high: the table's noise tail above its band is fitted as a second
     layer 7 mm up whose band holds the cross too; the cross fills its cells there, stays, and is
