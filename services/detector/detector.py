@@ -1025,11 +1025,11 @@ class Detector:
         ``packed_climb`` climb that grid (:func:`climb_on_occupancy`). The best ``packed_refine``
         that differ (and lie away from the ``known`` instances, which the other generators
         found, or are turned from them by ``packed_distinct_deg`` or more: a known pose turned
-        wrongly would leave no start near the right one) are fitted onto the scene, verified, and fitted at last on the scene points they
-        explain; each also turned about the support's normal by the multiples of 1/``packed_turns``
-        of a turn (the grid ranks a part turned half round about as high: it fills much the same
-        cells), the best of those staying. The ``known`` instances on the cluster are fitted so
-        too, as they are."""
+        wrongly would leave no start near the right one) are fitted onto the scene, verified,
+        and fitted at last on the scene points they explain; each also turned about the
+        support's normal by the multiples of 1/``packed_turns`` of a turn (the grid ranks a part
+        turned half round about as high: it fills much the same cells), the best of those
+        staying. The ``known`` instances on the cluster are fitted so too, as they are."""
         c = self.config
         if scene.plane is None or template.rests is None or not len(template.rests) or c.packed_refine == 0:
             return []
@@ -1038,14 +1038,14 @@ class Detector:
         several = c.cluster_extent_factor * template.diameter_m
         apart = 0.25 * template.diameter_m
         taken = np.array([f.scene_from_model for f in known]).reshape(-1, 4, 4)
-        turned_cos = 1 + 2 * np.cos(np.radians(c.packed_distinct_deg))
+        alike_trace = 1 + 2 * np.cos(np.radians(c.packed_distinct_deg))  # trace(R1^T R2) over it: turned less
 
         def away(poses: np.ndarray) -> np.ndarray:  # from what the other generators found, or turned from it
             # (a 95 mm tee beside others: Hough's pose of it, 122 degrees off and 30 mm away, blocked every start on it)
             if not len(taken):
                 return poses
             near = np.linalg.norm(poses[:, None, :3, 3] - taken[None, :, :3, 3], axis=2) <= apart
-            alike = np.einsum("pij,kij->pk", poses[:, :3, :3], taken[:, :3, :3]) > turned_cos
+            alike = np.einsum("pij,kij->pk", poses[:, :3, :3], taken[:, :3, :3]) > alike_trace
             return poses[~(near & alike).any(axis=1)]
 
         points, normals = self._facing_points(template)
