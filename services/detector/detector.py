@@ -1024,8 +1024,9 @@ class Detector:
         ``packed_seed_spacing_m`` apart, ranked by :func:`occupancy_support`; the best
         ``packed_climb`` climb that grid (:func:`climb_on_occupancy`). The best ``packed_refine``
         that differ (and lie away from the ``known`` instances, which the other generators
-        found, or are turned from them by ``packed_distinct_deg`` or more: a known pose turned
-        wrongly would leave no start near the right one) are fitted onto the scene, verified,
+        found, or are turned from them and their near-symmetric and round turns by
+        ``packed_distinct_deg`` or more: a known pose turned wrongly would leave no start near
+        the right one) are fitted onto the scene, verified,
         and fitted at last on the scene points they explain; each also turned about the
         support's normal by the multiples of 1/``packed_turns`` of a turn (the grid ranks a part
         turned half round about as high: it fills much the same cells), the best of those
@@ -1038,6 +1039,11 @@ class Detector:
         several = c.cluster_extent_factor * template.diameter_m
         apart = 0.25 * template.diameter_m
         taken = np.array([f.scene_from_model for f in known]).reshape(-1, 4, 4)
+        # A known pose and its turns that the template nearly repeats under (its near-symmetries
+        # and its turns about a round axis): a start turned like one of those is no new start.
+        alternatives, rounds = self._turns(template)
+        repeats = np.concatenate([np.eye(4)[None], alternatives, rounds])[:, :3, :3]
+        taken_turns = np.einsum("kij,sjl->ksil", taken[:, :3, :3], repeats)
         alike_trace = 1 + 2 * np.cos(np.radians(c.packed_distinct_deg))  # trace(R1^T R2) over it: turned less
 
         def away(poses: np.ndarray) -> np.ndarray:  # from what the other generators found, or turned from it
@@ -1045,7 +1051,7 @@ class Detector:
             if not len(taken):
                 return poses
             near = np.linalg.norm(poses[:, None, :3, 3] - taken[None, :, :3, 3], axis=2) <= apart
-            alike = np.einsum("pij,kij->pk", poses[:, :3, :3], taken[:, :3, :3]) > alike_trace
+            alike = (np.einsum("pij,ksij->pks", poses[:, :3, :3], taken_turns) > alike_trace).any(axis=2)
             return poses[~(near & alike).any(axis=1)]
 
         points, normals = self._facing_points(template)
