@@ -421,7 +421,7 @@ class DetectionConfig(_Section):
         default=True,
         description="Scenes of no one known sensor: an instance kept beside others (no cluster of its own) is refined "
         "again by the crop's LM-ICP and kept so where that explains the scene better (made-up parts' fused scans, "
-        "seeds 0-15: a block left 10 degrees off about the vertical set within 1; 66 -> 67 of 72)",
+        "seeds 0-15: a block left 10 degrees off about the vertical set within 1 degree; 66 -> 67 of 72)",
     )
     cluster_refine_iterations: int = Field(default=20, ge=1, description="Iterations per stage")
     cluster_refine_max_shift: float = Field(

@@ -207,6 +207,13 @@ class PreparedScene:
     noise_m: float = 0.0  # depth noise along the rays (1 sigma, robust, on the support); 0: not measured
     plane_area_m2: float = 0.0  # what the support plane's points cover (in plane_cell_m cells)
 
+    @property
+    def sensor_known(self) -> bool:
+        """Seen by one sensor whose place is known (given, or exact on the pixel grid): what
+        the fits along its rays need; a fused scan, or bare points whose sensor was only
+        searched for, is not."""
+        return self.viewpoint is not None and not self.viewpoint_searched
+
 
 @dataclass(frozen=True)
 class Found:
@@ -689,7 +696,7 @@ class Detector:
             return self._polished(scene, template, self._best_turn(scene, template, instance, alternatives, rounds, cluster))
         if len(rounds):  # beside others: its turns about the round axis, on what lies where those turns do
             hull = self._round_hull(scene, template, instance, rounds)
-            settled = self._best_turn(scene, template, instance, np.zeros((0, 4, 4)), rounds, hull, swept_only=True)
+            settled = self._best_turn(scene, template, instance, alternatives[:0], rounds, hull, swept_only=True)
         else:
             settled = self._fit_along_rays(scene, template, instance)  # not one object's cluster: no better twin
         return self._refit_on_crop(scene, template, settled)
@@ -703,7 +710,7 @@ class Detector:
         between its neighbours, can leave it turned: a 48 x 44 x 17 mm block lying between
         others in a fused scan stayed 10 degrees off about the vertical, and this fit set it
         within 1 degree (made-up parts' fused scans, seeds 0-15: 66 -> 67 of 72)."""
-        if not self.config.crop_refit or (scene.viewpoint is not None and not scene.viewpoint_searched):
+        if not self.config.crop_refit or scene.sensor_known:
             return found
         refitted = self._verify(scene, template, self._refine(scene, template, found.scene_from_model), lenient=found.lenient)
         return refitted if refitted is not None and self._choice(refitted) > self._choice(found) else found
@@ -732,7 +739,7 @@ class Detector:
         if (
             not c.fused_top_faces or scene.plane is None or found.cluster < 0
             or found.coverage < c.alternative_min_coverage  # not its own cluster: its neighbours' points too
-            or (scene.viewpoint is not None and not scene.viewpoint_searched)  # one known sensor
+            or scene.sensor_known
         ):  # fmt: skip
             return found
         pose = self._refine_on_segment(
@@ -1026,11 +1033,10 @@ class Detector:
         that differ (and lie away from the ``known`` instances, which the other generators
         found, or are turned from them and their near-symmetric and round turns by
         ``packed_distinct_deg`` or more: a known pose turned wrongly would leave no start near
-        the right one) are fitted onto the scene, verified,
-        and fitted at last on the scene points they explain; each also turned about the
-        support's normal by the multiples of 1/``packed_turns`` of a turn (the grid ranks a part
-        turned half round about as high: it fills much the same cells), the best of those
-        staying. The ``known`` instances on the cluster are fitted so too, as they are."""
+        the right one) are fitted onto the scene, verified, and fitted at last on the scene
+        points they explain; each also turned about the support's normal by the multiples of
+        1/``packed_turns`` of a turn (the grid ranks a part turned half round about as high: it
+        fills much the same cells), the best of those staying. The ``known`` instances on the cluster are fitted so too, as they are."""
         c = self.config
         if scene.plane is None or template.rests is None or not len(template.rests) or c.packed_refine == 0:
             return []
@@ -1549,7 +1555,7 @@ class Detector:
         measured, a template with a mesh. Built once per template."""
         if not self.config.ray_fit or template.mesh_vertices is None or template.mesh_triangles is None:
             return None
-        if scene.viewpoint is None or scene.viewpoint_searched or scene.noise_m <= 0:
+        if not scene.sensor_known or scene.noise_m <= 0:
             return None
         return _once(
             template.cache, "mesh_rays",

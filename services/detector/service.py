@@ -14,14 +14,15 @@ Scale-out: the instance that gets a request (a new model, an ``initialize``) is 
 It finds the live instances through their worker tokens, deals the request's templates out by
 cost (each template's ``Detector.template_cost``, from its size, its descriptor support and
 whether it is round about an axis: the dearest first, each to the instance with the least work
-so far, then evened out by moves and swaps: ``sharing.deal``; sorted names, sorted instances, itself included), sends each peer its
-share and the request's working voxel (finer for small templates: ``DetectionConfig.for_parts``,
-from all of the request's) and works on its own meanwhile. A peer's reply holds its share's
-per-template instances before conflicts between templates are settled; the coordinator
-re-verifies each of them on its own copy of the scene (deterministic: the same scene, template
-and pose give the same instance) and settles all conflicts at once, so the merged result is the
-same as one instance's. A peer whose token disappears, whose reply is an error or that does not
-answer within ``share_timeout_s`` has its share redone by the coordinator.
+so far, then evened out by moves and swaps: ``sharing.deal``; sorted names, sorted instances,
+itself included), sends each peer its share and the request's working voxel (finer for small
+templates: ``DetectionConfig.for_parts``, from all of the request's) and works on its own
+meanwhile. A peer's reply holds its share's per-template instances before conflicts between
+templates are settled; the coordinator re-verifies each of them on its own copy of the scene
+(deterministic: the same scene, template and pose give the same instance) and settles all
+conflicts at once, so the merged result is the same as one instance's. A peer whose token
+disappears, whose reply is an error or that does not answer within ``share_timeout_s`` has its
+share redone by the coordinator.
 
 Only the leader (the first live instance by name) acts on a new model or answers
 ``initialize``; every instance keeps the latest published Detections and answers queries for
