@@ -397,7 +397,7 @@ class Detector:
                 np.asarray(viewpoint, dtype=np.float64) if viewpoint is not None
                 else single_viewpoint(
                     cloud.points, cloud.normals, c.viewpoint_sample,
-                    refine=c.viewpoint_refine, refine_sample=c.viewpoint_refine_sample,
+                    refine=c.viewpoint_refine, refine_sample=c.viewpoint_refine_sample, workers=c.workers,
                 )
             )  # fmt: skip
         first, first_area, exponent, noise = None, 0, 0.0, 0.0
@@ -542,7 +542,7 @@ class Detector:
             pick = np.random.default_rng(1).choice(len(points), c.viewpoint_refine_sample, replace=False)
         index = neighbours(cKDTree(points), points[pick], k=c.normal_knn, radius_m=c.normal_radius_m, workers=c.workers)
         lines = estimate_normals(points, index, centres=points[pick])
-        return bare_viewpoint(points[pick], lines, up=None if plane is None else plane[:3])
+        return bare_viewpoint(points[pick], lines, up=None if plane is None else plane[:3], workers=c.workers)
 
     @_blas
     def detect(self, scene: PreparedScene, templates: list[PreparedTemplate]) -> list[Found]:

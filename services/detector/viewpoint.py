@@ -27,6 +27,7 @@ estimate, to a fraction of a millimetre.
 from __future__ import annotations
 
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import numpy as np
@@ -189,21 +190,36 @@ def _compass(cost: Callable[[np.ndarray], float], u: np.ndarray, best: float) ->
     return _unit(*p), best
 
 
-def _nearest_range(cost: Callable[[np.ndarray], float], centre: np.ndarray, u: np.ndarray, near: float, far: float, count: int) -> np.ndarray:
+def _costs(cost: Callable[[np.ndarray], float], positions: list[np.ndarray] | np.ndarray, workers: int) -> np.ndarray:
+    """``cost`` at each position, on ``workers`` threads: the conflicts' array work lets go of
+    the GIL (a view's 71 directions: 1.55x on two), and each position's is its own."""
+    if workers <= 1 or len(positions) < 2:
+        return np.array([cost(at) for at in positions])
+    with ThreadPoolExecutor(workers) as pool:
+        return np.array(list(pool.map(cost, positions)))
+
+
+def _nearest_range(
+    cost: Callable[[np.ndarray], float], centre: np.ndarray, u: np.ndarray, near: float, far: float, count: int,
+    workers: int = 1,
+) -> np.ndarray:
     """Moving in, the conflicts rise steeply once past the sensor, while moving out they only
     level off: the nearest range whose conflicts are near the least."""
     ranges = np.geomspace(near, far, 12)
-    values = np.array([cost(centre + r * u) for r in ranges])
+    values = _costs(cost, [centre + r * u for r in ranges], workers)
     ok = values <= 1.5 * values.min() + 0.002 * count
     return centre + ranges[int(np.argmax(ok))] * u
 
 
-def refine_viewpoint(points: np.ndarray, normals: np.ndarray, start: np.ndarray, *, directions: int = 300) -> np.ndarray:
+def refine_viewpoint(
+    points: np.ndarray, normals: np.ndarray, start: np.ndarray, *, directions: int = 300, workers: int = 1
+) -> np.ndarray:
     """The position seeing the points as one depth layer (fewest :func:`view_conflicts`).
 
     Direction first, from afar (there occlusion still fixes the direction, and a far view is
     nearly orthographic, so range matters little): a coarse search over the normals' cone near
-    ``start``, then a compass search. Range last (:func:`_nearest_range`).
+    ``start``, then a compass search. Range last (:func:`_nearest_range`). ``workers``: the
+    threads the coarse search's and the range's positions are scored on (:func:`_costs`).
     """
     centre = points.mean(axis=0)
     spacing = _spacing(points)
@@ -226,17 +242,17 @@ def refine_viewpoint(points: np.ndarray, normals: np.ndarray, start: np.ndarray,
     to = dirs[:, None, :] * far + centre - points[few][None]
     facing = np.einsum("gij,ij->gi", to, normals[few]) > -0.05 * np.linalg.norm(to, axis=2)
     dirs = np.r_[toward[None], dirs[facing.mean(axis=1) > 0.97]]
-    values = np.array([cost(centre + far * u) for u in dirs])
+    values = _costs(cost, centre + far * dirs, workers)
     u, best = _compass(lambda v: cost(centre + far * v), dirs[int(np.argmin(values))], float(values.min()))
     if at_start <= 4 * best + 0.02 * len(points):
         # About as good as the best direction; off by far, the table shows through the objects
         # in thousands of points.
         return start
-    return _nearest_range(cost, centre, u, near, far, len(points))
+    return _nearest_range(cost, centre, u, near, far, len(points), workers)
 
 
 def bare_viewpoint(
-    points: np.ndarray, lines: np.ndarray, *, up: np.ndarray | None = None, directions: int = 150
+    points: np.ndarray, lines: np.ndarray, *, up: np.ndarray | None = None, directions: int = 150, workers: int = 1
 ) -> np.ndarray | None:
     """The sensor of a single view whose normals have no signs (a file of bare points), or None.
 
@@ -245,7 +261,8 @@ def bare_viewpoint(
     directions from afar over the half space ``up`` points into (the support plane's object
     side: a sensor sees the parts standing on it), a compass search and the range as
     :func:`refine_viewpoint` does. None when even the best position sees several depth layers
-    (a fused scan, seen from all around), or for fewer than 50 points.
+    (a fused scan, seen from all around), or for fewer than 50 points. ``workers``: as
+    :func:`refine_viewpoint`'s.
     """
     if len(points) < 50:
         return None
@@ -268,11 +285,11 @@ def bare_viewpoint(
     dirs = _directions(directions)
     if up is not None:
         dirs = dirs[dirs @ up > 0.05]
-    values = np.array([cost(centre + far * u) for u in dirs])
+    values = _costs(cost, centre + far * dirs, workers)
     u, best = _compass(lambda v: cost(centre + far * v), dirs[int(np.argmin(values))], float(values.min()))
     if best > one_layer:
         return None
-    return _nearest_range(cost, centre, u, 0.3 * radius, far, len(points))
+    return _nearest_range(cost, centre, u, 0.3 * radius, far, len(points), workers)
 
 
 def single_viewpoint(
@@ -282,9 +299,11 @@ def single_viewpoint(
     *,
     refine: bool = _DEFAULTS["viewpoint_refine"].default,
     refine_sample: int = _DEFAULTS["viewpoint_refine_sample"].default,
+    workers: int = 1,
 ) -> np.ndarray | None:
     """The sensor position of a single view, from its normals (signed towards the sensor), or
-    None (no normals, or a fused scan: no one point sees every normal's front)."""
+    None (no normals, or a fused scan: no one point sees every normal's front); ``workers``:
+    the refinement's threads (:func:`refine_viewpoint`)."""
     if normals is None or len(points) < 50:
         return None
     points, normals = _unit_normals(np.asarray(points, np.float64), np.asarray(normals, np.float64))
@@ -303,7 +322,7 @@ def single_viewpoint(
     if refine_sample and len(points) > refine_sample:
         pick = np.random.default_rng(1).choice(len(points), refine_sample, replace=False)
         points, normals = points[pick], normals[pick]
-    return refine_viewpoint(points, normals, start)
+    return refine_viewpoint(points, normals, start, workers=workers)
 
 
 # A fitted pinhole explains a depth image's points when the mean cos(2 pi offset) of its pairs'
@@ -328,13 +347,26 @@ class LatticeFit(NamedTuple):
 def _pixel_offsets(x: np.ndarray, first: np.ndarray, second: np.ndarray, camera: np.ndarray) -> np.ndarray:
     """Pixel offsets (u, v) from ``first`` to ``second`` points seen by the pinhole ``x``: its
     centre, a turn (rotation vector) of the starting ``camera_from_world`` rotation ``camera``
-    and the log focal lengths (0: offsets on the image plane at unit depth)."""
+    and the log focal lengths (0: offsets on the image plane at unit depth). ``x`` may be a
+    stack ``(K, 8)`` of pinholes: offsets ``(K, N, 2)``."""
     from scipy.spatial.transform import Rotation
 
-    camera_from_world = Rotation.from_rotvec(x[3:6]).as_matrix() @ camera
-    focal = np.exp(x[6:8])
-    a, b = (first - x[:3]) @ camera_from_world.T, (second - x[:3]) @ camera_from_world.T
-    return focal * (b[:, :2] / b[:, 2:] - a[:, :2] / a[:, 2:])
+    stack = np.atleast_2d(x)
+    world_to_camera = (Rotation.from_rotvec(stack[:, 3:6]).as_matrix() @ camera).transpose(0, 2, 1)
+    centre = stack[:, None, :3]
+    a, b = (first[None] - centre) @ world_to_camera, (second[None] - centre) @ world_to_camera
+    offsets = np.exp(stack[:, None, 6:8]) * (b[..., :2] / b[..., 2:] - a[..., :2] / a[..., 2:])
+    return offsets if np.ndim(x) == 2 else offsets[0]
+
+
+def _forward_differences(residuals: Callable[[np.ndarray], np.ndarray], x: np.ndarray) -> np.ndarray:
+    """The Jacobian of ``residuals`` at ``x`` by forward differences with least_squares' own
+    steps (its "2-point"), the point and its steps evaluated in one call on their stack: one
+    call per step cost the fit as much again in numpy's per-call overhead."""
+    step = np.finfo(np.float64).eps ** 0.5 * np.where(x >= 0, 1.0, -1.0) * np.maximum(1.0, np.abs(x))
+    stepped = x + np.diag(step)
+    values = residuals(np.vstack([x, stepped]))
+    return ((values[1:] - values[0]) / (np.diag(stepped) - x)[:, None]).T
 
 
 def lattice_viewpoint(
@@ -371,7 +403,8 @@ def fit_lattice(points: np.ndarray, start: np.ndarray, *, pairs: int = 10000, se
         return None
     rng = np.random.default_rng(seed)
     pick = rng.choice(len(points), min(len(points), pairs // 2), replace=False)
-    _, near = cKDTree(points).query(points[pick], k=3)
+    # Unbalanced: built in a third of the time on a depth image's points, and its nearest are as exact.
+    _, near = cKDTree(points, balanced_tree=False).query(points[pick], k=3)
     first, second = points[np.r_[pick, pick]], points[np.r_[near[:, 1], near[:, 2]]]
     axis = points.mean(axis=0) - start
     if np.linalg.norm(axis) < 1e-6:
@@ -392,8 +425,12 @@ def fit_lattice(points: np.ndarray, start: np.ndarray, *, pairs: int = 10000, se
 
         def fitted(x: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[OptimizeResult, float]:
             """The pinhole fitted from ``x`` to the pairs ``a``-``b``, and its coherence on them."""
+            def residuals(x: np.ndarray) -> np.ndarray:  # one pinhole's (2N,), a stack's (K, 2N)
+                offsets = _pixel_offsets(x, a, b, camera)
+                return np.sin(np.pi * offsets).reshape(*offsets.shape[:-2], -1)
+
             fit = least_squares(
-                lambda x: np.sin(np.pi * _pixel_offsets(x, a, b, camera)).reshape(-1), x,
+                residuals, x, jac=lambda x: _forward_differences(residuals, x),
                 method="lm", xtol=1e-12, ftol=1e-12, max_nfev=_LATTICE_EVALUATIONS,
             )  # fmt: skip
             return fit, float(np.nan_to_num(np.cos(2 * np.pi * _pixel_offsets(fit.x, a, b, camera))).mean())
