@@ -15,6 +15,8 @@ whole vector is scaled to unit length, so squared distances between descriptors 
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -37,6 +39,7 @@ SPATIAL = AZIMUTH * ELEVATION * RADIAL  # 32
 SHAPE_BINS, COLOUR_BINS = 11, 31
 SHOT_LENGTH = SPATIAL * SHAPE_BINS  # 352
 SHOT_COLOUR_LENGTH = SHOT_LENGTH + SPATIAL * COLOUR_BINS  # 1344
+_LEAST_RUN = 256  # keypoints a run on a thread of its own holds at least (fewer: not worth the thread)
 
 
 def rgb_to_lab(colours: np.ndarray) -> np.ndarray:
@@ -154,6 +157,7 @@ def shot_descriptors(
     min_normal_cos: float | None = None,
     chunk: int = 65_536,
     workers: int = -1,
+    threads: int = 1,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(descriptors, frames)``: (K, 1344) colour SHOT with ``lab`` colours, else (K, 352) SHOT.
 
@@ -162,9 +166,26 @@ def shot_descriptors(
     descriptor's, it makes the frame far steadier under keypoint shifts and noise. With
     ``keypoint_normals`` and ``min_normal_cos`` the supports leave out surfaces facing away
     (see :func:`local_reference_frames`). ``workers``: the k-d tree queries' threads (-1: every core).
+    ``threads``: the keypoints are split into that many runs on threads of their own (their
+    array work lets go of the GIL: a view's 1556 colour SHOT, 1.5x on two), each run's
+    queries on one; a keypoint's descriptor is its own, so the same as in one run (to the
+    float32 they are stored in).
     """
     tree = tree or cKDTree(points)
     k = len(keypoints)
+    if threads > 1 and k >= 2 * _LEAST_RUN:
+        def run(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            return shot_descriptors(
+                points, normals, keypoints[rows], radius_m=radius_m, lab=lab,
+                keypoint_lab=None if keypoint_lab is None else keypoint_lab[rows],
+                frames=None if frames is None else frames[rows], tree=tree, max_neighbours=max_neighbours,
+                frame_radius_m=frame_radius_m, keypoint_normals=None if keypoint_normals is None else keypoint_normals[rows],
+                min_normal_cos=min_normal_cos, chunk=chunk, workers=1,
+            )  # fmt: skip
+
+        with ThreadPoolExecutor(threads) as pool:
+            runs = list(pool.map(run, np.array_split(np.arange(k), min(threads, k // _LEAST_RUN))))
+        return np.concatenate([d for d, _ in runs]), np.concatenate([f for _, f in runs])
     owner, index = radius_neighbours(tree, keypoints, radius_m, max_neighbours=max_neighbours, workers=workers)
     owner, index = _facing(owner, index, normals, keypoint_normals, min_normal_cos)
     if frames is None:

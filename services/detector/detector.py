@@ -1202,7 +1202,8 @@ class Detector:
         """Descriptors at ``keypoints`` (indices into ``points``). A support over 3 cm is sampled
         on a grid ``support_spacing_factor`` x its radius (as densely, in supports, as a 3 cm
         one at the working voxel): its cost grows as its area otherwise, and a 25 cm part's
-        took seconds, for no steadier a histogram."""
+        took seconds, for no steadier a histogram. On ``workers`` threads: a scene's are made by
+        the first template job that needs them while the others wait for them."""
         c = self.config
         centres, centre_normals = points[keypoints], normals[keypoints]
         centre_lab = None if lab is None else lab[keypoints]
@@ -1214,7 +1215,7 @@ class Detector:
         return shot_descriptors(
             points, normals, centres, radius_m=radius_m, lab=lab, keypoint_lab=centre_lab, tree=tree,
             max_neighbours=c.descriptor_max_neighbours, frame_radius_m=frame_radius_m,
-            keypoint_normals=centre_normals, min_normal_cos=c.facing_cos, workers=c.workers,
+            keypoint_normals=centre_normals, min_normal_cos=c.facing_cos, workers=c.workers, threads=c.workers,
         )  # fmt: skip
 
     def scene_descriptors(

@@ -134,6 +134,12 @@ def test_shape_only_scene_descriptors_equal_the_shape_part_of_colour_ones() -> N
     assert shape.shape[1] == SHOT_LENGTH
     assert np.allclose(shape_part(colour), shape, atol=1e-6)
     assert np.allclose(small, shape, atol=1e-6)
+    # Split into runs on threads: each keypoint's descriptor and frame as in one run.
+    every = dict(common, keypoint_normals=normals, lab=rgb_to_lab(colours), chunk=1000)
+    split, split_frames = shot_descriptors(points, normals, points, threads=3, **every)
+    whole, whole_frames = shot_descriptors(points, normals, points, **every)
+    assert len(points) >= 3 * 256 and np.array_equal(split_frames, whole_frames)
+    assert split.shape == whole.shape and np.allclose(split, whole, atol=1e-6)
     # The detector compares colourless templates with the scene's SHOT alone, made without colour.
     detector = Detector(DetectionConfig(remove_plane=False, cluster_hypotheses=False, visibility=False))
     scene = detector.prepare_scene(points, colours=colours)
