@@ -347,26 +347,13 @@ class LatticeFit(NamedTuple):
 def _pixel_offsets(x: np.ndarray, first: np.ndarray, second: np.ndarray, camera: np.ndarray) -> np.ndarray:
     """Pixel offsets (u, v) from ``first`` to ``second`` points seen by the pinhole ``x``: its
     centre, a turn (rotation vector) of the starting ``camera_from_world`` rotation ``camera``
-    and the log focal lengths (0: offsets on the image plane at unit depth). ``x`` may be a
-    stack ``(K, 8)`` of pinholes: offsets ``(K, N, 2)``."""
+    and the log focal lengths (0: offsets on the image plane at unit depth)."""
     from scipy.spatial.transform import Rotation
 
-    stack = np.atleast_2d(x)
-    world_to_camera = (Rotation.from_rotvec(stack[:, 3:6]).as_matrix() @ camera).transpose(0, 2, 1)
-    centre = stack[:, None, :3]
-    a, b = (first[None] - centre) @ world_to_camera, (second[None] - centre) @ world_to_camera
-    offsets = np.exp(stack[:, None, 6:8]) * (b[..., :2] / b[..., 2:] - a[..., :2] / a[..., 2:])
-    return offsets if np.ndim(x) == 2 else offsets[0]
-
-
-def _forward_differences(residuals: Callable[[np.ndarray], np.ndarray], x: np.ndarray) -> np.ndarray:
-    """The Jacobian of ``residuals`` at ``x`` by forward differences with least_squares' own
-    steps (its "2-point"), the point and its steps evaluated in one call on their stack: one
-    call per step cost the fit as much again in numpy's per-call overhead."""
-    step = np.finfo(np.float64).eps ** 0.5 * np.where(x >= 0, 1.0, -1.0) * np.maximum(1.0, np.abs(x))
-    stepped = x + np.diag(step)
-    values = residuals(np.vstack([x, stepped]))
-    return ((values[1:] - values[0]) / (np.diag(stepped) - x)[:, None]).T
+    camera_from_world = Rotation.from_rotvec(x[3:6]).as_matrix() @ camera
+    focal = np.exp(x[6:8])
+    a, b = (first - x[:3]) @ camera_from_world.T, (second - x[:3]) @ camera_from_world.T
+    return focal * (b[:, :2] / b[:, 2:] - a[:, :2] / a[:, 2:])
 
 
 def lattice_viewpoint(
@@ -425,12 +412,8 @@ def fit_lattice(points: np.ndarray, start: np.ndarray, *, pairs: int = 10000, se
 
         def fitted(x: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[OptimizeResult, float]:
             """The pinhole fitted from ``x`` to the pairs ``a``-``b``, and its coherence on them."""
-            def residuals(x: np.ndarray) -> np.ndarray:  # one pinhole's (2N,), a stack's (K, 2N)
-                offsets = _pixel_offsets(x, a, b, camera)
-                return np.sin(np.pi * offsets).reshape(*offsets.shape[:-2], -1)
-
             fit = least_squares(
-                residuals, x, jac=lambda x: _forward_differences(residuals, x),
+                lambda x: np.sin(np.pi * _pixel_offsets(x, a, b, camera)).reshape(-1), x,
                 method="lm", xtol=1e-12, ftol=1e-12, max_nfev=_LATTICE_EVALUATIONS,
             )  # fmt: skip
             return fit, float(np.nan_to_num(np.cos(2 * np.pi * _pixel_offsets(fit.x, a, b, camera))).mean())

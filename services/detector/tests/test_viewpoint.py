@@ -226,35 +226,6 @@ def test_a_depth_image_is_seen_from_its_sensor_from_a_start_half_a_metre_off() -
     assert not prepared.viewpoint_searched and np.linalg.norm(prepared.viewpoint - eye) < 1e-3
 
 
-def test_the_pinhole_fits_stacked_jacobian_is_least_squares_own_forward_differences(ray_cast: Callable) -> None:
-    """The pinhole fit evaluates a point and its steps in one call on their stack: the same
-    offsets as one pinhole at a time, and the same Jacobian as least_squares' "2-point"."""
-    from scipy.optimize._numdiff import approx_derivative
-
-    from telepick.detector.viewpoint import _forward_differences, _pixel_offsets, plane_axes
-
-    rng = np.random.default_rng(8)
-    eye = _eye(1.0, 52)
-    points, _ = _ray_cast_view(ray_cast, eye, rng, voxel_m=0.0)
-    first, second = points[:300], points[300:600]
-    axis = points.mean(axis=0) - eye
-    camera = np.array([*plane_axes(axis / np.linalg.norm(axis)), axis / np.linalg.norm(axis)])
-    stack = np.c_[eye + rng.normal(0, 0.01, (4, 3)), rng.normal(0, 0.02, (4, 3)), rng.normal(5, 0.1, (4, 2))]
-    each = np.stack([_pixel_offsets(x, first, second, camera) for x in stack])
-    assert each.shape == (4, 300, 2)
-    np.testing.assert_allclose(_pixel_offsets(stack, first, second, camera), each, rtol=1e-12, atol=1e-9)
-
-    def residuals(x: np.ndarray) -> np.ndarray:
-        offsets = _pixel_offsets(x, first, second, camera)
-        return np.sin(np.pi * offsets).reshape(*offsets.shape[:-2], -1)
-
-    for x in stack:
-        ours = _forward_differences(residuals, x)
-        theirs = approx_derivative(residuals, x, method="2-point")
-        assert ours.shape == theirs.shape == (600, 8)
-        np.testing.assert_allclose(ours, theirs, rtol=1e-6, atol=1e-6 * np.abs(theirs).max())
-
-
 def test_the_viewpoint_search_on_two_threads_finds_what_it_finds_on_one(ray_cast: Callable) -> None:
     """The search scores its positions on ``workers`` threads: each position's conflicts are its
     own, so the sensor found is the same to the bit."""
