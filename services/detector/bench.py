@@ -54,7 +54,7 @@ from .sharing import deal
 from .surface import downsample
 from .template_cache import TemplateCache
 
-__all__ = ["baseline_detect", "bench_scene", "mssd", "read_parts", "run_bench", "score", "symmetries", "unseen_scene", "write_parts"]
+__all__ = ["baseline_detect", "bench_scene", "mssd", "read_parts", "run_bench", "score", "symmetric_errors", "symmetries", "unseen_scene", "write_parts"]
 
 log = logging.getLogger("telepick.detector")
 
@@ -165,9 +165,14 @@ def _closest_symmetric(estimate: np.ndarray, truth: np.ndarray, vertices: np.nda
     return min((truth @ s for s in syms), key=lambda t: mssd(vertices, estimate, t))
 
 
-def _errors(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
-    translation = float(np.linalg.norm(estimate[:3, 3] - truth[:3, 3]))
-    return translation, rotation_angle_deg(estimate[:3, :3].T @ truth[:3, :3])
+def symmetric_errors(
+    estimate: np.ndarray, truth: np.ndarray, vertices: np.ndarray, syms: np.ndarray | None
+) -> tuple[float, float]:
+    """``estimate``'s translation (m) and rotation (degrees) errors from the nearest of the
+    part's symmetric poses to ``truth`` (:func:`_closest_symmetric`)."""
+    nearest = _closest_symmetric(estimate, truth, vertices, syms)
+    translation = float(np.linalg.norm(estimate[:3, 3] - nearest[:3, 3]))
+    return translation, rotation_angle_deg(estimate[:3, :3].T @ nearest[:3, :3])
 
 
 def score(scene: TwinScene, detections: list[tuple[str, np.ndarray]], meshes: dict[str, np.ndarray],
@@ -189,8 +194,7 @@ def score(scene: TwinScene, detections: list[tuple[str, np.ndarray]], meshes: di
         if best_i >= 0 and best < 0.1 * diameter:
             used.add(best_i)
             correct += 1
-            truth = _closest_symmetric(pose, scene.objects[best_i].world_from_object, vertices, syms.get(name))
-            errors.append(_errors(pose, truth))
+            errors.append(symmetric_errors(pose, scene.objects[best_i].world_from_object, vertices, syms.get(name)))
             attributed.append((best_i, True))
         elif scene.objects:  # a false detection counts against the object nearest it
             near = min(range(len(scene.objects)), key=lambda i: float(

@@ -1036,7 +1036,8 @@ class Detector:
         the right one) are fitted onto the scene, verified, and fitted at last on the scene
         points they explain; each also turned about the support's normal by the multiples of
         1/``packed_turns`` of a turn (the grid ranks a part turned half round about as high: it
-        fills much the same cells), the best of those staying. The ``known`` instances on the cluster are fitted so too, as they are."""
+        fills much the same cells), the best of those staying. The ``known`` instances on the
+        cluster are fitted so too, as they are."""
         c = self.config
         if scene.plane is None or template.rests is None or not len(template.rests) or c.packed_refine == 0:
             return []

@@ -104,7 +104,7 @@ def test_detect_sets_a_part_round_but_for_its_slots_at_its_own_turn(
     seeds' poses came out 145, 65 and 149 degrees off)."""
     from scipy.spatial.transform import Rotation
 
-    from telepick.detector.bench import _closest_symmetric, _errors, symmetries
+    from telepick.detector.bench import symmetric_errors, symmetries
     from telepick.detector.offline import detect_files
     from telepick.objectdb.files import sample_surface
 
@@ -122,8 +122,7 @@ def test_detect_sets_a_part_round_but_for_its_slots_at_its_own_turn(
     pose = np.asarray(found["pose"])
     pose[:3, 3] *= 0.001  # in metres, as the bench's symmetries are
     truth[:3, 3] *= 0.001
-    nearest = _closest_symmetric(pose, truth, vertices * 0.001, symmetries(vertices * 0.001, triangles))
-    translation_m, rotation_deg = _errors(pose, nearest)
+    translation_m, rotation_deg = symmetric_errors(pose, truth, vertices * 0.001, symmetries(vertices * 0.001, triangles))
     assert rotation_deg < 3.0 and translation_m < 0.002, (rotation_deg, translation_m)
 
 

@@ -8,11 +8,10 @@ import numpy as np
 import pytest
 
 from telepick.detector.bench import (
-    _closest_symmetric,
-    _errors,
     _shipped_mesh,
     _templates,
     bench_scene,
+    symmetric_errors,
     symmetries,
 )
 from telepick.detector.config import DetectionConfig, part_diameter
@@ -130,7 +129,7 @@ def test_the_detector_fits_a_single_views_instances_along_its_rays() -> None:
         points, normals = shipped[part.name]
         template = detector.prepare_template(part.name, points, normals=normals, mesh=mesh)
         [found] = [f for f in detector.detect(prepared, [template]) if np.linalg.norm(f.scene_from_model[:3, 3] - part.world_from_object[:3, 3]) < 0.02]
-        return _errors(found.scene_from_model, _closest_symmetric(found.scene_from_model, part.world_from_object, vertices, syms))[1]
+        return symmetric_errors(found.scene_from_model, part.world_from_object, vertices, syms)[1]
 
     assert rotation_error((vertices, triangles)) < 1.0
     assert rotation_error(None) > 3.0

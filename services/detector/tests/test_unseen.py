@@ -11,11 +11,10 @@ from scipy.spatial.transform import Rotation
 
 from telepick.cli import main
 from telepick.detector.bench import (
-    _closest_symmetric,
-    _errors,
     mssd,
     read_parts,
     score,
+    symmetric_errors,
     symmetries,
     unseen_scene,
     write_parts,
@@ -61,7 +60,7 @@ def test_detect_finds_made_up_parts_in_a_view_from_files(tmp_path: Path) -> None
     assert result["correct"] == result["truth"] == result["detections"] == 3, answer
     for name, pose in found:
         truth = next(o.world_from_object for o in scene.objects if o.name == name)
-        translation, _ = _symmetric_errors(pose, truth, parts[name][0], syms[name])
+        translation, _ = symmetric_errors(pose, truth, parts[name][0], syms[name])
         assert translation < 0.003, (name, translation)
 
 
@@ -83,7 +82,7 @@ def test_detect_fits_made_up_parts_along_the_rays_of_the_files_pixel_grid(tmp_pa
     name = "unseen_7003_4_bracket"
     (truth,) = [o.world_from_object for o in scene.objects if o.name == name]
     (pose,) = [p for n, p in found if n == name]
-    rotation = _symmetric_errors(pose, truth, parts[name][0], syms[name])[1]
+    rotation = symmetric_errors(pose, truth, parts[name][0], syms[name])[1]
     assert rotation < 4.5, rotation
 
 
@@ -191,7 +190,7 @@ def test_a_part_beside_others_in_a_fused_scan_is_refitted_on_its_crop(tmp_path: 
     assert result["correct"] == result["truth"] == result["detections"] == 3, answer
     [block] = [o for o in scene.objects if np.ptp(parts[o.name][0], axis=0).min() < 0.02]
     [pose] = [p for n, p in found if n == block.name]
-    translation, rotation = _symmetric_errors(pose, block.world_from_object, parts[block.name][0], syms[block.name])
+    translation, rotation = symmetric_errors(pose, block.world_from_object, parts[block.name][0], syms[block.name])
     assert translation < 0.002 and rotation < 2.0, (translation, rotation)
 
 
@@ -206,7 +205,7 @@ def test_a_part_beside_others_is_found_where_another_generator_turned_it_wrongly
     [tee] = [o for o in scene.objects if np.ptp(parts[o.name][0], axis=0)[:2].min() > 0.09]
     poses = [p for n, p in found if n == tee.name]
     assert len(poses) == 1, answer
-    translation, rotation = _symmetric_errors(poses[0], tee.world_from_object, parts[tee.name][0], syms[tee.name])
+    translation, rotation = symmetric_errors(poses[0], tee.world_from_object, parts[tee.name][0], syms[tee.name])
     assert translation < 0.002 and rotation < 2.0, (translation, rotation)
 
 
@@ -221,7 +220,7 @@ def test_detect_finds_a_flat_part_lying_in_the_supports_noisy_band(tmp_path: Pat
     syms = symmetries(*parts[name])
     poses = [np.asarray(d["pose"]) for d in answer["detections"] if d["name"] == name]
     assert len(poses) == 1, answer
-    translation, rotation = _symmetric_errors(poses[0], truth, parts[name][0], syms)
+    translation, rotation = symmetric_errors(poses[0], truth, parts[name][0], syms)
     assert translation < 0.003 and rotation < 5.0, (translation, rotation)
 
 
@@ -331,7 +330,7 @@ def _found_where_put(parts: dict, answer: dict, truth: dict[str, np.ndarray]) ->
     for name, pose in found.items():
         vertices = parts[name][0]
         syms = symmetries(*parts[name])
-        translation, _ = _symmetric_errors(pose, truth[name], vertices, syms)
+        translation, _ = symmetric_errors(pose, truth[name], vertices, syms)
         assert translation < 0.003, (name, translation)
         assert mssd(vertices, pose, truth[name], syms) < 0.1 * part_diameter(vertices), name
 
@@ -371,12 +370,6 @@ def _tless_pair(shared_data: Path) -> list[Path]:
     """T-LESS parts 07 and 10 of the data (millimetres), which nothing was tuned on."""
     tless = shared_data / "object_meshes" / "tless"
     return [tless / "obj_07.stl", tless / "obj_10.stl"]
-
-
-def _symmetric_errors(pose: np.ndarray, truth: np.ndarray, vertices: np.ndarray, syms: np.ndarray) -> tuple[float, float]:
-    """``pose``'s translation (m) and rotation (degrees) errors from the nearest of the part's
-    symmetric poses to ``truth``."""
-    return _errors(pose, _closest_symmetric(pose, truth, vertices, syms))
 
 
 def _scored(scene: TwinScene, parts: dict, answer: dict) -> tuple[list, dict, dict]:
